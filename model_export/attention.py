@@ -1,0 +1,124 @@
+"""Epipolar attention: fuse reference-view features into the source image's depth encoder.
+
+For each source pixel p at one encoder stage, the query q(p) attends over the K depth hypotheses
+d_1..d_K of every reference view i. The key of hypothesis k is the reference key map sampled where
+p at depth d_k projects; its value is the hypothesis' depth code times a mask code (one learned
+vector for "inside the reference image and in front of it", one for "outside"). The attention
+output, summed over views, is added to the encoder feature (paper Sec. 3.2).
+"""
+
+import math
+
+import torch
+from torch import nn
+
+from model_export.epipolar import project_to_references, sample_references
+
+INSIDE, OUTSIDE = 0, 1
+"""Rows of the mask code table."""
+
+
+class DepthCode(nn.Module):
+    """The value vector of each depth hypothesis: ``weight`` [K, C].
+
+    ``learned`` is trained; ``cosine`` is the transformer's sinusoidal position code; ``linear`` is
+    one random direction scaled by the hypothesis index; ``uniform`` is one random vector for all
+    hypotheses (no depth information: the paper's ablation). The random ones are seeded, and all
+    non-learned codes are buffers stored in checkpoints.
+    """
+
+    def __init__(self, kind: str, num_hypotheses: int, channels: int, seed: int = 0) -> None:
+        super().__init__()
+        if kind == "learned":
+            self.weight = nn.Parameter(torch.randn(num_hypotheses, channels))
+            return
+        generator = torch.Generator().manual_seed(seed)
+        index = torch.arange(num_hypotheses, dtype=torch.float32).unsqueeze(1)
+        if kind == "cosine":
+            frequency = torch.exp(torch.arange(0, channels, 2).float() * (-math.log(10000.0) / channels))
+            code = torch.zeros(num_hypotheses, channels)
+            code[:, 0::2] = torch.sin(index * frequency)
+            code[:, 1::2] = torch.cos(index * frequency)[:, : channels // 2]
+        elif kind == "linear":
+            code = torch.randn(1, channels, generator=generator) * index
+        elif kind == "uniform":
+            code = torch.randn(1, channels, generator=generator).repeat(num_hypotheses, 1)
+        else:
+            raise ValueError(f"unknown depth code {kind!r}")
+        self.register_buffer("weight", code)
+
+
+class EpipolarAttention(nn.Module):
+    """Scaled dot-product attention over depth hypotheses along epipolar lines, at one stage.
+
+    Parameter names (``query``, ``key``, ``mask_code``, ``depth_code``, ``value_out``,
+    ``matching_out``, ``encoder_out``) are part of the checkpoint format.
+    """
+
+    def __init__(
+        self, channels: int, num_hypotheses: int, depth_code: str, reduction: int, trained_references: int
+    ) -> None:
+        super().__init__()
+        att_channels = channels // reduction
+        self.query = nn.Conv2d(channels, att_channels, 1)
+        self.key = nn.Conv2d(channels, att_channels, 1, bias=False)
+        self.mask_code = nn.Embedding(2, att_channels)
+        self.depth_code = DepthCode(depth_code, num_hypotheses, att_channels)
+        self.value_out = nn.Conv2d(att_channels, channels, 1)
+        self.matching_out = nn.Conv2d(channels, channels, 1)
+        self.encoder_out = nn.Conv2d(channels, channels, 1)
+        self.scale = 1.0 / math.sqrt(att_channels)
+        self.trained_references = trained_references
+
+    def forward(
+        self,
+        encoder_feature: torch.Tensor,
+        matching_features: torch.Tensor,
+        k_views: torch.Tensor,
+        ref_from_source: torch.Tensor,
+        hypotheses: torch.Tensor,
+    ) -> torch.Tensor:
+        """Fuse one stage.
+
+        Args:
+            encoder_feature: [B, C, h, w] the source image's depth-encoder feature.
+            matching_features: [B, N+1, C, h, w] feature-extractor maps, source first.
+            k_views: [B, N+1, 3, 3] intrinsics at this stage's stride, source first.
+            ref_from_source: [B, N, 4, 4].
+            hypotheses: [K] depths, far to near.
+        Returns:
+            [B, C, h, w] fused depth-encoder feature.
+        """
+        source_feature = matching_features[:, 0]
+        references = matching_features[:, 1:]
+        batch, views = references.shape[0], references.shape[1]
+        height, width = source_feature.shape[2], source_feature.shape[3]
+
+        query = self.query(source_feature)  # [B, c, h, w]
+        keys = self.key(references.flatten(0, 1))
+        keys = keys.reshape(batch, views, keys.shape[1], height, width)  # [B, N, c, h, w]
+        grid, outside = project_to_references(
+            k_views[:, 0],
+            k_views[:, 1:],
+            ref_from_source,
+            hypotheses.reshape(1, -1, 1, 1),
+            (height, width),
+            (height, width),
+        )
+        sampled = sample_references(keys, grid)  # [B, N, c, K, h, w]
+        logits = (query.unsqueeze(1).unsqueeze(3) * sampled).sum(2) * self.scale  # [B, N, K, h, w]
+        weights = logits.softmax(dim=2)
+
+        # value(k) = depth_code[k] * mask_code[outside(k)]: split the weights by mask row
+        # and contract over hypotheses with one matmul each. The sum over views is taken as
+        # trained_references x the mean, so N references weigh what the trained count did.
+        outside_weights = weights * outside.to(weights.dtype)
+        inside_weights = weights - outside_weights
+        code = self.depth_code.weight  # [K, c]
+        inside = (inside_weights.permute(0, 1, 3, 4, 2) @ code).mean(1)  # [B, h, w, c]
+        outside_part = (outside_weights.permute(0, 1, 3, 4, 2) @ code).mean(1)
+        attended = inside * self.mask_code.weight[INSIDE] + outside_part * self.mask_code.weight[OUTSIDE]
+        attended = attended.permute(0, 3, 1, 2) * self.trained_references  # [B, c, h, w]
+
+        fused = self.value_out(attended) + self.matching_out(source_feature)
+        return encoder_feature + self.encoder_out(encoder_feature) + fused

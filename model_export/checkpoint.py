@@ -1,0 +1,94 @@
+"""Our own checkpoint format: safetensors with readable parameter names and the config inside.
+
+The safetensors metadata holds ``format`` = ``mvs2d-checkpoint``, ``format_version`` and
+``config`` (the :class:`MVS2DConfig` as JSON), so a file alone rebuilds its network.
+"""
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, safe_open, save_file
+from torch import nn
+
+from model_export.config import MVS2DConfig
+from model_export.mvs2d import MVS2D
+
+FORMAT = "mvs2d-checkpoint"
+FORMAT_VERSION = "1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be read or does not fit the network; the message says why."""
+
+
+def strict_load(model: nn.Module, state: dict[str, torch.Tensor], source: str) -> None:
+    """Load ``state`` into ``model`` or raise :class:`CheckpointError` naming every bad entry."""
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    mis_shaped = [
+        f"{name} (checkpoint {list(state[name].shape)}, network {list(expected[name].shape)})"
+        for name in sorted(set(state) & set(expected))
+        if state[name].shape != expected[name].shape
+    ]
+    problems = [
+        f"{label}: {_listing(items)}"
+        for label, items in (("missing", missing), ("unexpected", unexpected), ("wrong shape", mis_shaped))
+        if items
+    ]
+    if problems:
+        raise CheckpointError(f"{source} does not fit the network. " + "; ".join(problems))
+    model.load_state_dict({k: v.to(expected[k].dtype) for k, v in state.items()}, strict=True)
+
+
+def _listing(items: list[str], limit: int = 8) -> str:
+    shown = ", ".join(items[:limit])
+    return f"{len(items)} ({shown}{', ...' if len(items) > limit else ''})"
+
+
+def save_checkpoint(
+    model: MVS2D, path: str | Path, dtype: torch.dtype = torch.float32, extra: dict[str, str] | None = None
+) -> None:
+    """Write ``model``'s state (floating tensors cast to ``dtype``) and config to ``path``."""
+    state = {
+        name: (t.to(dtype) if t.is_floating_point() else t).contiguous()
+        for name, t in model.state_dict().items()
+    }
+    metadata = {"format": FORMAT, "format_version": FORMAT_VERSION, "config": json.dumps(asdict(model.config))}
+    metadata.update(extra or {})
+    save_file(state, str(path), metadata=metadata)
+
+
+def read_checkpoint_metadata(path: str | Path) -> dict[str, str]:
+    """The safetensors metadata of one of our checkpoints (raises :class:`CheckpointError`)."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+    except (OSError, SafetensorError) as err:
+        raise CheckpointError(f"cannot read checkpoint {path}: {err}") from err
+    if metadata.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not an mvs2d checkpoint (metadata format={metadata.get('format')!r})")
+    return metadata
+
+
+def config_from_metadata(metadata: dict[str, str]) -> MVS2DConfig:
+    """Rebuild the config stored by :func:`save_checkpoint`."""
+    fields = json.loads(metadata["config"])
+    for key in ("attention_layers", "training_resolution"):
+        fields[key] = tuple(fields[key])
+    return MVS2DConfig(**fields)
+
+
+def load_checkpoint(path: str | Path) -> MVS2D:
+    """Build the network stored in one of our checkpoints, weights loaded strictly, in eval mode."""
+    config = config_from_metadata(read_checkpoint_metadata(path))
+    try:
+        state = load_file(str(path))
+    except (OSError, SafetensorError) as err:
+        raise CheckpointError(f"cannot read checkpoint {path}: {err}") from err
+    model = MVS2D(config)
+    strict_load(model, state, str(path))
+    return model.eval()

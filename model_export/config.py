@@ -1,0 +1,85 @@
+"""Network configuration: the few knobs that shape MVS2D, and the variants of the original release."""
+
+from dataclasses import dataclass, replace
+
+DEPTH_CODES: tuple[str, ...] = ("learned", "cosine", "linear", "uniform")
+ATTENTION_CANDIDATES: tuple[str, ...] = ("layer2", "layer3", "layer4")
+
+
+@dataclass(frozen=True)
+class MVS2DConfig:
+    """What shapes an MVS2D network.
+
+    Depths (``min_depth``, ``max_depth``) are in the units of the training data: metres for
+    ScanNet and DeMoN, millimetres for DTU.
+    """
+
+    variant: str
+    attention_layers: tuple[str, ...]
+    """ResNet-18 stages whose depth-encoder output is fused with epipolar attention."""
+    num_hypotheses: int
+    """K, the depth hypotheses sampled along each epipolar line (uniform in inverse depth)."""
+    min_depth: float
+    max_depth: float
+    trained_views: int
+    """Views per sample in training, source included (the original ``num_frame``)."""
+    confidence_head: bool
+    """Whether the network also predicts a log Laplacian scale (the original ``pred_conf``)."""
+    depth_code: str = "learned"
+    """How hypotheses are encoded as attention values: one of :data:`DEPTH_CODES`."""
+    num_anchors: int = 512
+    """Depth anchors of the output softmax (uniform in inverse depth)."""
+    attention_reduction: int = 4
+    """Channel reduction of queries and keys (the original ``att_rate``)."""
+    confidence_window: int = 16
+    """Half-width, in anchors, of the window whose probability mass is the confidence."""
+    training_resolution: tuple[int, int] = (480, 640)
+    """(height, width) the variant was trained at."""
+
+    def __post_init__(self) -> None:
+        if self.depth_code not in DEPTH_CODES:
+            raise ValueError(f"depth_code must be one of {DEPTH_CODES}, got {self.depth_code!r}")
+        bad = [layer for layer in self.attention_layers if layer not in ATTENTION_CANDIDATES]
+        if bad:
+            raise ValueError(f"attention_layers must be among {ATTENTION_CANDIDATES}, got {bad}")
+        if not 0 < self.min_depth < self.max_depth:
+            raise ValueError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
+        if self.trained_views < 2 and self.attention_layers:
+            raise ValueError("a multi-view variant needs trained_views >= 2")
+
+
+_SCANNET = MVS2DConfig(
+    variant="scannet",
+    attention_layers=("layer2",),
+    num_hypotheses=32,
+    min_depth=0.3,
+    max_depth=10.1,
+    trained_views=3,
+    confidence_head=False,
+)
+
+VARIANTS: dict[str, MVS2DConfig] = {
+    "scannet": _SCANNET,
+    "scannet_robust": replace(
+        _SCANNET, variant="scannet_robust", attention_layers=("layer2", "layer3", "layer4")
+    ),
+    "demon": replace(_SCANNET, variant="demon", min_depth=0.5, max_depth=32.0, trained_views=2),
+    "dtu": replace(
+        _SCANNET,
+        variant="dtu",
+        num_hypotheses=96,
+        min_depth=425.0,
+        max_depth=935.0,
+        trained_views=5,
+        confidence_head=True,
+        training_resolution=(1152, 1536),
+    ),
+    "mono": replace(_SCANNET, variant="mono", attention_layers=()),
+}
+
+
+def get_config(variant: str, **overrides: object) -> MVS2DConfig:
+    """The release configuration of ``variant``, with optional field overrides (e.g. depth_code)."""
+    if variant not in VARIANTS:
+        raise ValueError(f"unknown variant {variant!r}; known: {sorted(VARIANTS)}")
+    return replace(VARIANTS[variant], **overrides)

@@ -1,0 +1,147 @@
+"""MVS2D (Yang et al., CVPR 2022): a 2D U-Net on the source image, fused with epipolar attention.
+
+Vocabulary: the *source* image is the one whose depth is estimated; *references* are the other
+views (the original code names them the other way round).
+"""
+
+import torch
+from torch import nn
+
+from model_export.attention import EpipolarAttention
+from model_export.config import MVS2DConfig
+from model_export.decoder import DepthDecoder, DepthRegressor, FeatureUNet, Refinement
+from model_export.epipolar import intrinsics_at_stride
+from model_export.resnet import STAGE_CHANNELS, STAGE_STRIDES, STAGES, ResNet18
+
+DEPTH_FEATURES = 256
+"""Channels of the depth features fed to the regressor and the refinement."""
+
+
+def inverse_depth_range(min_depth: float, max_depth: float, count: int) -> torch.Tensor:
+    """``count`` depths uniform in inverse depth, far (``max_depth``) to near, as float32.
+
+    Computed in float64 and cast, like the original release.
+    """
+    inverse = torch.linspace(1.0 / max_depth, 1.0 / min_depth, count, dtype=torch.float64)
+    return (1.0 / inverse).float()
+
+
+class MVS2D(nn.Module):
+    """The network. One instance takes any N >= 1 references and any H, W that are multiples of 32.
+
+    Submodules: ``feature_extractor`` (ResNet-18 cut after the last attention stage, run on every
+    view), ``depth_encoder`` (ResNet-18 on the source), ``attention`` (one
+    :class:`EpipolarAttention` per fused stage), ``decoder``, ``unet``, ``depth_regressor`` and
+    ``refine``. Buffers: ``depth_hypotheses`` [K] and ``depth_anchors`` [A], far to near.
+    """
+
+    def __init__(self, config: MVS2DConfig) -> None:
+        super().__init__()
+        self.config = config
+        layers = config.attention_layers
+        self.feature_extractor = ResNet18(last_stage=layers[-1]) if layers else None
+        self.depth_encoder = ResNet18()
+        self.attention = nn.ModuleDict(
+            {
+                name: EpipolarAttention(
+                    STAGE_CHANNELS[name],
+                    config.num_hypotheses,
+                    config.depth_code,
+                    config.attention_reduction,
+                    trained_references=config.trained_views - 1,
+                )
+                for name in layers
+            }
+        )
+        self.decoder = DepthDecoder()
+        out_channels = DEPTH_FEATURES + (1 if config.confidence_head else 0)
+        self.unet = FeatureUNet(64, out_channels)
+        self.depth_regressor = DepthRegressor(DEPTH_FEATURES, config.num_anchors)
+        self.refine = Refinement(DEPTH_FEATURES)
+        self.register_buffer(
+            "depth_hypotheses", inverse_depth_range(config.min_depth, config.max_depth, config.num_hypotheses)
+        )
+        self.register_buffer(
+            "depth_anchors", inverse_depth_range(config.min_depth, config.max_depth, config.num_anchors)
+        )
+
+    def forward(
+        self,
+        source: torch.Tensor,
+        references: torch.Tensor,
+        intrinsics: torch.Tensor,
+        ref_from_source: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
+        """Estimate the source image's depth.
+
+        Args:
+            source: [B, 3, H, W] RGB in [0, 1] (no mean/std normalisation); H, W multiples of 32.
+            references: [B, N, 3, H, W] likewise.
+            intrinsics: [B, N+1, 3, 3] pixels, at H x W, source first.
+            ref_from_source: [B, N, 4, 4] source-camera -> reference-camera rigid transforms
+                (metres, or the training data's unit).
+        Returns:
+            ``depth`` [B, 1, H, W]; ``depth_coarse`` [B, 1, H/4, W/4] (the softmax expectation
+            before refinement); ``confidence`` [B, 1, H, W] in [0, 1] (probability mass within
+            ``confidence_window`` anchors of the expected one); with the confidence head also
+            ``uncertainty`` [B, 1, H, W] (Laplacian scale, depth units) and ``log_uncertainty``.
+        """
+        skips = self._encode(source, references, intrinsics, ref_from_source)
+        features = self.unet(self.decoder(skips))  # [B, 256 (+1), H/4, W/4]
+        depth_features = features[:, :DEPTH_FEATURES]
+        coarse, probabilities = self.depth_regressor(depth_features, self.depth_anchors)
+        outputs = {
+            "depth": self.refine(coarse, depth_features),
+            "depth_coarse": coarse,
+            "confidence": upsample4(self._confidence(probabilities)),
+        }
+        if self.config.confidence_head:
+            log_uncertainty = upsample4(features[:, DEPTH_FEATURES:])
+            outputs["log_uncertainty"] = log_uncertainty
+            outputs["uncertainty"] = log_uncertainty.exp()
+        return outputs
+
+    def _encode(
+        self,
+        source: torch.Tensor,
+        references: torch.Tensor,
+        intrinsics: torch.Tensor,
+        ref_from_source: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
+        """The depth encoder's skips (``stem``, ``layer1``..``layer4``), fused where configured."""
+        encoder = self.depth_encoder
+        x = encoder.stem(source)
+        skips = {"stem": x}
+        matching = None
+        batch, views = references.shape[0], references.shape[1] + 1
+        if self.feature_extractor is not None:
+            all_views = torch.cat([source.unsqueeze(1), references], dim=1).flatten(0, 1)
+            matching = self.feature_extractor.stem(all_views)  # [B*(N+1), 64, H/2, W/2]
+        for name in STAGES:
+            x = encoder.stage(name, x)
+            if matching is not None and name in self.feature_extractor.stages:
+                matching = self.feature_extractor.stage(name, matching)
+            if name in self.attention:
+                stage_maps = matching.reshape(batch, views, *matching.shape[1:])
+                x = self.attention[name](
+                    x,
+                    stage_maps,
+                    intrinsics_at_stride(intrinsics, STAGE_STRIDES[name]),
+                    ref_from_source,
+                    self.depth_hypotheses,
+                )
+            skips[name] = x
+        return skips
+
+    def _confidence(self, probabilities: torch.Tensor) -> torch.Tensor:
+        """Probability mass [B, 1, h, w] within ``confidence_window`` anchors of the expected index."""
+        index = torch.arange(probabilities.shape[1], dtype=probabilities.dtype, device=probabilities.device)
+        index = index.reshape(1, -1, 1, 1)
+        expected = (probabilities * index).sum(1, keepdim=True)
+        near = ((index - expected).abs() <= self.config.confidence_window).to(probabilities.dtype)
+        return (probabilities * near).sum(1, keepdim=True)
+
+
+def upsample4(x: torch.Tensor) -> torch.Tensor:
+    """Nearest-neighbour x4 upsampling of [B, C, h, w]."""
+    return torch.nn.functional.interpolate(x, scale_factor=4.0, mode="nearest")

@@ -1,0 +1,36 @@
+"""The geometry contract shared by training and serving (numpy only).
+
+Conventions (see docs/geometry.md):
+- pixels: u right, v down, origin at the centre of the top-left pixel;
+- camera axes: OpenCV (x right, y down, z forward); OpenGL axes are converted at the edge;
+- a pose is a 4x4 rigid transform, either ``world_to_camera`` or ``camera_to_world``;
+- the network consumes ``ref_from_source[i] = E_i @ inv(E_0)`` (E = world_to_camera), float64.
+"""
+
+from mvs2d_geometry.errors import GeometryError
+from mvs2d_geometry.intrinsics import (
+    as_per_view_intrinsics,
+    scale_intrinsics,
+    validate_intrinsics,
+)
+from mvs2d_geometry.poses import (
+    AXES,
+    POSE_CONVENTIONS,
+    invert_rigid,
+    ref_from_source,
+    to_world_to_camera,
+    validate_poses,
+)
+
+__all__ = [
+    "AXES",
+    "POSE_CONVENTIONS",
+    "GeometryError",
+    "as_per_view_intrinsics",
+    "invert_rigid",
+    "ref_from_source",
+    "scale_intrinsics",
+    "to_world_to_camera",
+    "validate_intrinsics",
+    "validate_poses",
+]

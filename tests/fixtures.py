@@ -1,0 +1,91 @@
+"""Access to ../shared/fixtures: the official release's layouts, golden outputs and real frames."""
+
+import json
+import os
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import torch
+
+SHARED = Path(os.environ.get("MVS2D_SHARED", Path(__file__).resolve().parents[2] / "shared"))
+OFFICIAL = SHARED / "fixtures" / "official"
+SCANNET = SHARED / "fixtures" / "scannet_scene0708_00"
+
+GOLDEN_FILES = {
+    "golden_scannet.npz": "scannet",
+    "golden_scannet_1ref.npz": "scannet",
+    "golden_robust.npz": "scannet_robust",
+    "golden_dtu.npz": "dtu",
+}
+
+
+@cache
+def layouts() -> dict:
+    return json.loads((OFFICIAL / "layouts.json").read_text())
+
+
+@cache
+def sensitivity() -> dict:
+    return json.loads((OFFICIAL / "sensitivity.json").read_text())
+
+
+def golden(name: str) -> dict[str, np.ndarray]:
+    with np.load(OFFICIAL / name) as z:
+        return {k: z[k] for k in z.files}
+
+
+def deterministic_official_state_dict(variant: str, gain: float = 2.2, quad: float = 1.0) -> dict:
+    """The fixture README's deterministic weights for ``variant``, in the official layout.
+
+    ``depth_values`` and ``depth_expectation_anchor`` are the model's own (1 / linspace in
+    inverse depth, float64 then float32).
+    """
+    entries = layouts()[variant]["state_dict"]
+    options = layouts()[variant]["options"]
+    names = sorted(name for name, *_ in entries)
+    position = {name: index for index, name in enumerate(names)}
+    state = {}
+    for name, shape, dtype, _kind in entries:
+        n = int(np.prod(shape)) if shape else 1
+        ii = np.arange(n, dtype=np.int64)
+        i = ii.astype(np.float64)
+        base = np.sin(1.3 * i + 0.7 * position[name] + quad * ((ii * ii) % 8191).astype(np.float64))
+        if name.endswith("num_batches_tracked"):
+            value = np.zeros(n, dtype=np.int64)
+        elif name == "depth_values":
+            value = 1.0 / np.linspace(1 / options["max_depth"], 1 / options["min_depth"], options["nlabel"])
+        elif name == "depth_expectation_anchor":
+            value = 1.0 / np.linspace(
+                1 / options["max_depth"], 1 / options["min_depth"], options["num_depth_regressor_anchor"]
+            )
+        elif name.endswith("running_mean"):
+            value = 0.05 * base
+        elif name.endswith("running_var"):
+            value = 1 + 0.1 * np.abs(base)
+        elif len(shape) == 1 and name.endswith(".weight"):
+            value = 1 + 0.1 * base
+        elif name.endswith(".bias"):
+            value = 0.02 * base
+        elif len(shape) >= 2:
+            value = base * gain / np.sqrt(np.prod(shape[1:]))
+        else:
+            raise AssertionError(f"no rule for {name}")
+        state[name] = torch.from_numpy(value.astype(getattr(np, dtype)).reshape(shape))
+    return state
+
+
+def golden_inputs(g: dict[str, np.ndarray]) -> tuple[torch.Tensor, ...]:
+    """(source, references, intrinsics, ref_from_source) as the goldens were fed, batch 1."""
+    from mvs2d_geometry import ref_from_source
+
+    images = torch.from_numpy(g["images"]).permute(0, 3, 1, 2).float() / 255.0  # [V, 3, H, W]
+    views = images.shape[0]
+    k = np.repeat(g["K"].astype(np.float32)[None], views, axis=0)
+    relative = ref_from_source(g["poses_fed"].astype(np.float64))
+    return (
+        images[:1],
+        images[1:].unsqueeze(0),
+        torch.from_numpy(k).unsqueeze(0),
+        torch.from_numpy(relative.astype(np.float32)).unsqueeze(0),
+    )
