@@ -8,7 +8,8 @@ from model_export.official import load_official_checkpoint
 
 def build_model(variant: str, **overrides: object) -> MVS2D:
     """A freshly initialised network of the release ``variant`` (``scannet``, ``scannet_robust``,
-    ``demon``, ``dtu``, ``mono``), with optional config overrides such as ``depth_code="cosine"``."""
+    ``demon``, ``dtu``, ``mono``), with optional config overrides such as
+    ``depth_code="cosine"``."""
     return MVS2D(get_config(variant, **overrides))
 
 

@@ -35,7 +35,9 @@ class DepthCode(nn.Module):
         generator = torch.Generator().manual_seed(seed)
         index = torch.arange(num_hypotheses, dtype=torch.float32).unsqueeze(1)
         if kind == "cosine":
-            frequency = torch.exp(torch.arange(0, channels, 2).float() * (-math.log(10000.0) / channels))
+            frequency = torch.exp(
+                torch.arange(0, channels, 2).float() * (-math.log(10000.0) / channels)
+            )
             code = torch.zeros(num_hypotheses, channels)
             code[:, 0::2] = torch.sin(index * frequency)
             code[:, 1::2] = torch.cos(index * frequency)[:, : channels // 2]
@@ -56,7 +58,12 @@ class EpipolarAttention(nn.Module):
     """
 
     def __init__(
-        self, channels: int, num_hypotheses: int, depth_code: str, reduction: int, trained_references: int
+        self,
+        channels: int,
+        num_hypotheses: int,
+        depth_code: str,
+        reduction: int,
+        trained_references: int,
     ) -> None:
         super().__init__()
         att_channels = channels // reduction
@@ -117,7 +124,9 @@ class EpipolarAttention(nn.Module):
         code = self.depth_code.weight  # [K, c]
         inside = (inside_weights.permute(0, 1, 3, 4, 2) @ code).mean(1)  # [B, h, w, c]
         outside_part = (outside_weights.permute(0, 1, 3, 4, 2) @ code).mean(1)
-        attended = inside * self.mask_code.weight[INSIDE] + outside_part * self.mask_code.weight[OUTSIDE]
+        attended = (
+            inside * self.mask_code.weight[INSIDE] + outside_part * self.mask_code.weight[OUTSIDE]
+        )
         attended = attended.permute(0, 3, 1, 2) * self.trained_references  # [B, c, h, w]
 
         fused = self.value_out(attended) + self.matching_out(source_feature)

@@ -36,7 +36,11 @@ def strict_load(model: nn.Module, state: dict[str, torch.Tensor], source: str) -
     ]
     problems = [
         f"{label}: {_listing(items)}"
-        for label, items in (("missing", missing), ("unexpected", unexpected), ("wrong shape", mis_shaped))
+        for label, items in (
+            ("missing", missing),
+            ("unexpected", unexpected),
+            ("wrong shape", mis_shaped),
+        )
         if items
     ]
     if problems:
@@ -50,14 +54,21 @@ def _listing(items: list[str], limit: int = 8) -> str:
 
 
 def save_checkpoint(
-    model: MVS2D, path: str | Path, dtype: torch.dtype = torch.float32, extra: dict[str, str] | None = None
+    model: MVS2D,
+    path: str | Path,
+    dtype: torch.dtype = torch.float32,
+    extra: dict[str, str] | None = None,
 ) -> None:
     """Write ``model``'s state (floating tensors cast to ``dtype``) and config to ``path``."""
     state = {
         name: (t.to(dtype) if t.is_floating_point() else t).contiguous()
         for name, t in model.state_dict().items()
     }
-    metadata = {"format": FORMAT, "format_version": FORMAT_VERSION, "config": json.dumps(asdict(model.config))}
+    metadata = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "config": json.dumps(asdict(model.config)),
+    }
     metadata.update(extra or {})
     save_file(state, str(path), metadata=metadata)
 
@@ -70,7 +81,9 @@ def read_checkpoint_metadata(path: str | Path) -> dict[str, str]:
     except (OSError, SafetensorError) as err:
         raise CheckpointError(f"cannot read checkpoint {path}: {err}") from err
     if metadata.get("format") != FORMAT:
-        raise CheckpointError(f"{path} is not an mvs2d checkpoint (metadata format={metadata.get('format')!r})")
+        raise CheckpointError(
+            f"{path} is not an mvs2d checkpoint (metadata format={metadata.get('format')!r})"
+        )
     return metadata
 
 

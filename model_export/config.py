@@ -1,4 +1,4 @@
-"""Network configuration: the few knobs that shape MVS2D, and the variants of the original release."""
+"""Network configuration: the knobs that shape MVS2D, and the variants of the original release."""
 
 from dataclasses import dataclass, replace
 
@@ -43,7 +43,9 @@ class MVS2DConfig:
         if bad:
             raise ValueError(f"attention_layers must be among {ATTENTION_CANDIDATES}, got {bad}")
         if not 0 < self.min_depth < self.max_depth:
-            raise ValueError(f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}")
+            raise ValueError(
+                f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}"
+            )
         if self.trained_views < 2 and self.attention_layers:
             raise ValueError("a multi-view variant needs trained_views >= 2")
 

@@ -29,7 +29,9 @@ class ConvELU(nn.Module):
 class UpStage(nn.Module):
     """``reduce`` the channels, upsample x2 (nearest), concatenate the skip, ``fuse``."""
 
-    def __init__(self, in_channels: int, out_channels: int, skip_channels: int, kernel_size: int) -> None:
+    def __init__(
+        self, in_channels: int, out_channels: int, skip_channels: int, kernel_size: int
+    ) -> None:
         super().__init__()
         self.reduce = ConvELU(in_channels, out_channels, kernel_size)
         self.fuse = ConvELU(out_channels + skip_channels, out_channels, kernel_size)
@@ -44,7 +46,9 @@ class DepthDecoder(nn.Module):
 
     def __init__(self) -> None:
         super().__init__()
-        self.up4 = UpStage(STAGE_CHANNELS["layer4"], DECODER_CHANNELS[4], STAGE_CHANNELS["layer3"], 1)
+        self.up4 = UpStage(
+            STAGE_CHANNELS["layer4"], DECODER_CHANNELS[4], STAGE_CHANNELS["layer3"], 1
+        )
         self.up3 = UpStage(DECODER_CHANNELS[4], DECODER_CHANNELS[3], STAGE_CHANNELS["layer2"], 3)
         self.up2 = UpStage(DECODER_CHANNELS[3], DECODER_CHANNELS[2], STAGE_CHANNELS["layer1"], 3)
         self.final = ConvELU(DECODER_CHANNELS[2], DECODER_CHANNELS[1], 3)
@@ -95,7 +99,7 @@ class UpBlock(nn.Module):
 
 
 class FeatureUNet(nn.Module):
-    """Three-level U-Net at 1/4 resolution: [B, 64, h, w] -> [B, out_channels, h, w] (h, w % 8 == 0)."""
+    """Three-level U-Net at 1/4 resolution: [B, 64, h, w] -> [B, out, h, w]; h, w multiples of 8."""
 
     CHANNELS: tuple[int, ...] = (128, 64, 32, 16)
 
@@ -118,7 +122,7 @@ class FeatureUNet(nn.Module):
 
 
 class DepthRegressor(nn.Module):
-    """Logits over ``anchors`` (depths uniform in inverse depth, far to near) and their expectation."""
+    """Softmax over ``anchors`` (uniform in inverse depth, far to near) and its expected depth."""
 
     def __init__(self, in_channels: int, num_anchors: int) -> None:
         super().__init__()
@@ -126,7 +130,9 @@ class DepthRegressor(nn.Module):
         self.bn = nn.BatchNorm2d(num_anchors)
         self.logits = nn.Conv2d(num_anchors, num_anchors, 1)
 
-    def forward(self, features: torch.Tensor, anchors: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(
+        self, features: torch.Tensor, anchors: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """[B, 256, h, w] -> (depth [B, 1, h, w], probabilities [B, A, h, w])."""
         probabilities = self.logits(F.relu(self.bn(self.conv(features)))).softmax(dim=1)
         depth = (probabilities * anchors.reshape(1, -1, 1, 1)).sum(1, keepdim=True)

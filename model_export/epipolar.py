@@ -14,11 +14,11 @@ import torch
 import torch.nn.functional as F
 
 _MIN_ABS_Z = 1e-6
-"""|z| below this is replaced by this value before dividing (the point is flagged outside anyway)."""
+"""|z| below this is replaced by it before dividing (the point is flagged outside anyway)."""
 
 
 def invert_intrinsics(k: torch.Tensor) -> torch.Tensor:
-    """Closed-form inverse of pinhole intrinsics [..., 3, 3] = [[fx, s, cx], [0, fy, cy], [0, 0, 1]].
+    """Closed-form inverse of pinhole K [..., 3, 3] = [[fx, s, cx], [0, fy, cy], [0, 0, 1]].
 
     Assumes K has that form (the geometry contract refuses any other).
     """
@@ -66,11 +66,15 @@ def project_to_references(
     ys = torch.arange(height, dtype=k_source.dtype, device=k_source.device)
     xs = torch.arange(width, dtype=k_source.dtype, device=k_source.device)
     grid_y, grid_x = torch.meshgrid(ys, xs, indexing="ij")
-    pixels = torch.stack([grid_x.reshape(-1), grid_y.reshape(-1), torch.ones_like(grid_x).reshape(-1)])
+    pixels = torch.stack(
+        [grid_x.reshape(-1), grid_y.reshape(-1), torch.ones_like(grid_x).reshape(-1)]
+    )
 
     rotation = ref_from_source[..., :3, :3]
     translation = ref_from_source[..., :3, 3:4]
-    rays = k_references @ rotation @ invert_intrinsics(k_source).unsqueeze(1) @ pixels  # [B, N, 3, hw]
+    rays = (
+        k_references @ rotation @ invert_intrinsics(k_source).unsqueeze(1) @ pixels
+    )  # [B, N, 3, hw]
     offset = k_references @ translation  # [B, N, 3, 1]
     depth = depths.flatten(2).unsqueeze(1).unsqueeze(1)  # [B|1, 1, 1, D, hw|1]
     points = rays.unsqueeze(3) * depth + offset.unsqueeze(3)  # [B, N, 3, D, hw]

@@ -59,10 +59,12 @@ class MVS2D(nn.Module):
         self.depth_regressor = DepthRegressor(DEPTH_FEATURES, config.num_anchors)
         self.refine = Refinement(DEPTH_FEATURES)
         self.register_buffer(
-            "depth_hypotheses", inverse_depth_range(config.min_depth, config.max_depth, config.num_hypotheses)
+            "depth_hypotheses",
+            inverse_depth_range(config.min_depth, config.max_depth, config.num_hypotheses),
         )
         self.register_buffer(
-            "depth_anchors", inverse_depth_range(config.min_depth, config.max_depth, config.num_anchors)
+            "depth_anchors",
+            inverse_depth_range(config.min_depth, config.max_depth, config.num_anchors),
         )
 
     def forward(
@@ -134,8 +136,10 @@ class MVS2D(nn.Module):
         return skips
 
     def _confidence(self, probabilities: torch.Tensor) -> torch.Tensor:
-        """Probability mass [B, 1, h, w] within ``confidence_window`` anchors of the expected index."""
-        index = torch.arange(probabilities.shape[1], dtype=probabilities.dtype, device=probabilities.device)
+        """Probability mass [B, 1, h, w] within ``confidence_window`` anchors of the expectation."""
+        index = torch.arange(
+            probabilities.shape[1], dtype=probabilities.dtype, device=probabilities.device
+        )
         index = index.reshape(1, -1, 1, 1)
         expected = (probabilities * index).sum(1, keepdim=True)
         near = ((index - expected).abs() <= self.config.confidence_window).to(probabilities.dtype)

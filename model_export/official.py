@@ -13,7 +13,7 @@ import torch
 
 from model_export.checkpoint import CheckpointError, strict_load
 from model_export.config import MVS2DConfig, get_config
-from model_export.mvs2d import MVS2D
+from model_export.mvs2d import MVS2D, inverse_depth_range
 
 FIXED_RENAMES: tuple[tuple[str, str], ...] = (
     ("depth_expectation_anchor", "depth_anchors"),
@@ -106,7 +106,9 @@ def convert_official_state_dict(
     converted: dict[str, torch.Tensor] = {}
     unknown: list[str] = []
     for name, tensor in state.items():
-        match = next(((old, new) for old, new in table if name == old or name.startswith(old)), None)
+        match = next(
+            ((old, new) for old, new in table if name == old or name.startswith(old)), None
+        )
         if match is None:
             unknown.append(name)
         elif match[1] is not None:
@@ -115,13 +117,15 @@ def convert_official_state_dict(
 
 
 def read_official_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
-    """Read ``model.pth`` with ``torch.load(weights_only=True)`` and unwrap it to a flat state dict."""
+    """Read ``model.pth`` with ``torch.load(weights_only=True)``, unwrapped to a flat state dict."""
     try:
         loaded = torch.load(str(path), map_location="cpu", weights_only=True)
     except FileNotFoundError as err:
         raise CheckpointError(f"checkpoint {path} does not exist") from err
     except Exception as err:  # torch raises many types for truncated or foreign files
-        raise CheckpointError(f"cannot read checkpoint {path}: {type(err).__name__}: {err}") from err
+        raise CheckpointError(
+            f"cannot read checkpoint {path}: {type(err).__name__}: {err}"
+        ) from err
     return as_state_dict(loaded, str(path))
 
 
@@ -135,9 +139,13 @@ def as_state_dict(loaded: object, source: str) -> dict[str, torch.Tensor]:
                 break
     if not isinstance(loaded, Mapping) or not loaded:
         raise CheckpointError(f"{source} is not a state dict (found {type(loaded).__name__})")
-    not_tensors = [str(k) for k, v in loaded.items() if not isinstance(k, str) or not torch.is_tensor(v)]
+    not_tensors = [
+        str(k) for k, v in loaded.items() if not isinstance(k, str) or not torch.is_tensor(v)
+    ]
     if not_tensors:
-        raise CheckpointError(f"{source} is not a state dict: entries that are not tensors: {not_tensors[:8]}")
+        raise CheckpointError(
+            f"{source} is not a state dict: entries that are not tensors: {not_tensors[:8]}"
+        )
     if all(k.startswith("module.") for k in loaded):
         return {k[len("module.") :]: v for k, v in loaded.items()}
     return dict(loaded)
@@ -170,11 +178,12 @@ def load_official_checkpoint(
 
 def _check_depth_range(model: MVS2D, state: Mapping[str, torch.Tensor], source: str) -> None:
     """The checkpoint's own hypotheses must be the variant's (same range, same count)."""
-    ours = model.depth_hypotheses
+    c = model.config
+    ours = inverse_depth_range(c.min_depth, c.max_depth, c.num_hypotheses)
     theirs = state["depth_values"].float()
     if not torch.allclose(ours, theirs, rtol=1e-5):
-        c = model.config
         raise CheckpointError(
-            f"{source}: depth_values span [{theirs.min().item():g}, {theirs.max().item():g}], but variant "
-            f"{c.variant!r} expects [{c.min_depth:g}, {c.max_depth:g}]; is it another variant's checkpoint?"
+            f"{source}: depth_values span [{theirs.min().item():g}, {theirs.max().item():g}], "
+            f"but variant {c.variant!r} expects [{c.min_depth:g}, {c.max_depth:g}]; "
+            "is it another variant's checkpoint?"
         )

@@ -8,7 +8,13 @@ import torch
 from torch import nn
 
 STAGES: tuple[str, ...] = ("layer1", "layer2", "layer3", "layer4")
-STAGE_CHANNELS: dict[str, int] = {"stem": 64, "layer1": 64, "layer2": 128, "layer3": 256, "layer4": 512}
+STAGE_CHANNELS: dict[str, int] = {
+    "stem": 64,
+    "layer1": 64,
+    "layer2": 128,
+    "layer3": 256,
+    "layer4": 512,
+}
 STAGE_STRIDES: dict[str, int] = {"stem": 2, "layer1": 4, "layer2": 8, "layer3": 16, "layer4": 32}
 
 
@@ -58,7 +64,10 @@ class ResNet18(nn.Module):
             channels = STAGE_CHANNELS[name]
             stride = 1 if index == 0 else 2
             self.add_module(
-                name, nn.Sequential(BasicBlock(in_channels, channels, stride), BasicBlock(channels, channels))
+                name,
+                nn.Sequential(
+                    BasicBlock(in_channels, channels, stride), BasicBlock(channels, channels)
+                ),
             )
             in_channels = channels
 

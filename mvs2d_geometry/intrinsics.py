@@ -28,10 +28,13 @@ def as_per_view_intrinsics(intrinsics: np.ndarray, num_views: int) -> np.ndarray
     if k.ndim == 3 and k.shape[1:] == (3, 3):
         if k.shape[0] != num_views:
             raise GeometryError(
-                _FIELD, f"got {k.shape[0]} matrices for {num_views} views (give one, or one per view)"
+                _FIELD,
+                f"got {k.shape[0]} matrices for {num_views} views (give one, or one per view)",
             )
         return k
-    raise GeometryError(_FIELD, f"expected shape [3, 3] or [{num_views}, 3, 3], got {list(k.shape)}")
+    raise GeometryError(
+        _FIELD, f"expected shape [3, 3] or [{num_views}, 3, 3], got {list(k.shape)}"
+    )
 
 
 def validate_intrinsics(intrinsics: np.ndarray) -> None:
@@ -48,7 +51,9 @@ def validate_intrinsics(intrinsics: np.ndarray) -> None:
             raise GeometryError(_FIELD, "holds NaN or Inf", view)
         if not np.allclose(kv[2], (0.0, 0.0, 1.0), atol=1e-9) or abs(kv[1, 0]) > 1e-9:
             raise GeometryError(
-                _FIELD, f"not a pinhole matrix (want [[fx,s,cx],[0,fy,cy],[0,0,1]], got {kv.tolist()})", view
+                _FIELD,
+                f"not a pinhole matrix (want [[fx,s,cx],[0,fy,cy],[0,0,1]], got {kv.tolist()})",
+                view,
             )
         if kv[0, 0] <= 0 or kv[1, 1] <= 0:
             raise GeometryError(

@@ -39,10 +39,14 @@ def validate_poses(poses: np.ndarray, field: str = _FIELD) -> None:
         rot = pv[:3, :3]
         err = float(np.abs(rot.T @ rot - np.eye(3)).max())
         if err > _ORTHONORMAL_TOL:
-            raise GeometryError(field, f"rotation is not orthonormal (max |R^T R - I| = {err:.3g})", view)
+            raise GeometryError(
+                field, f"rotation is not orthonormal (max |R^T R - I| = {err:.3g})", view
+            )
         det = float(np.linalg.det(rot))
         if det < 0:
-            raise GeometryError(field, f"rotation has determinant {det:.3g} (a reflection, not +1)", view)
+            raise GeometryError(
+                field, f"rotation has determinant {det:.3g} (a reflection, not +1)", view
+            )
 
 
 def invert_rigid(transforms: np.ndarray) -> np.ndarray:
@@ -71,7 +75,9 @@ def to_world_to_camera(
         [V, 4, 4] float64 world-to-camera, OpenCV axes, metres.
     """
     if convention not in POSE_CONVENTIONS:
-        raise GeometryError("pose_convention", f"must be one of {list(POSE_CONVENTIONS)}, got {convention!r}")
+        raise GeometryError(
+            "pose_convention", f"must be one of {list(POSE_CONVENTIONS)}, got {convention!r}"
+        )
     if axes not in AXES:
         raise GeometryError("axes", f"must be one of {list(AXES)}, got {axes!r}")
     if not (np.isfinite(unit_scale) and unit_scale > 0):
@@ -86,7 +92,7 @@ def to_world_to_camera(
 
 
 def ref_from_source(world_to_camera: np.ndarray) -> np.ndarray:
-    """Relative transforms ``T_i = E_i @ inv(E_0)`` mapping source-camera to reference-camera points.
+    """Relative transforms ``T_i = E_i @ inv(E_0)``: source-camera points to reference-camera ones.
 
     Args:
         world_to_camera: [V, 4, 4], the source first.
@@ -99,5 +105,7 @@ def ref_from_source(world_to_camera: np.ndarray) -> np.ndarray:
     """
     e = np.asarray(world_to_camera, dtype=np.float64)
     if e.ndim != 3 or e.shape[0] < 2 or e.shape[1:] != (4, 4):
-        raise GeometryError(_FIELD, f"need [V >= 2, 4, 4] world-to-camera poses, got {list(e.shape)}")
+        raise GeometryError(
+            _FIELD, f"need [V >= 2, 4, 4] world-to-camera poses, got {list(e.shape)}"
+        )
     return e[1:] @ invert_rigid(e[0])

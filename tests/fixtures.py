@@ -54,10 +54,14 @@ def deterministic_official_state_dict(variant: str, gain: float = 2.2, quad: flo
         if name.endswith("num_batches_tracked"):
             value = np.zeros(n, dtype=np.int64)
         elif name == "depth_values":
-            value = 1.0 / np.linspace(1 / options["max_depth"], 1 / options["min_depth"], options["nlabel"])
+            value = 1.0 / np.linspace(
+                1 / options["max_depth"], 1 / options["min_depth"], options["nlabel"]
+            )
         elif name == "depth_expectation_anchor":
             value = 1.0 / np.linspace(
-                1 / options["max_depth"], 1 / options["min_depth"], options["num_depth_regressor_anchor"]
+                1 / options["max_depth"],
+                1 / options["min_depth"],
+                options["num_depth_regressor_anchor"],
             )
         elif name.endswith("running_mean"):
             value = 0.05 * base
@@ -89,3 +93,23 @@ def golden_inputs(g: dict[str, np.ndarray]) -> tuple[torch.Tensor, ...]:
         torch.from_numpy(k).unsqueeze(0),
         torch.from_numpy(relative.astype(np.float32)).unsqueeze(0),
     )
+
+
+def scannet_frames(frame_ids: tuple[int, ...] = (2, 3, 4)) -> dict[str, np.ndarray]:
+    """The real ScanNet frames: ``images`` [V, 480, 640, 3] uint8 RGB, ``poses`` [V, 4, 4]
+    world-to-camera (as the files store them), ``K`` [3, 3], ``depth`` [480, 640] metres of the
+    first frame (0 = no depth)."""
+    import cv2
+
+    images = [
+        cv2.cvtColor(cv2.imread(str(SCANNET / "rgb" / f"{i:06d}.jpg")), cv2.COLOR_BGR2RGB)
+        for i in frame_ids
+    ]
+    poses = [np.loadtxt(SCANNET / "pose" / f"{i:06d}.txt") for i in frame_ids]
+    depth_mm = cv2.imread(str(SCANNET / "depth" / f"{frame_ids[0]:06d}.png"), cv2.IMREAD_UNCHANGED)
+    return {
+        "images": np.stack(images),
+        "poses": np.stack(poses),
+        "K": np.loadtxt(SCANNET / "intrinsics.txt"),
+        "depth": depth_mm.astype(np.float64) / 1000.0,
+    }

@@ -4,8 +4,15 @@ import numpy as np
 import pytest
 import torch
 
-from fixtures import GOLDEN_FILES, deterministic_official_state_dict, golden, golden_inputs, sensitivity
 from model_export import load_official_checkpoint
+
+from fixtures import (
+    GOLDEN_FILES,
+    deterministic_official_state_dict,
+    golden,
+    golden_inputs,
+    sensitivity,
+)
 
 TOLERANCE_X_NOISE = 50
 
@@ -26,7 +33,10 @@ def test_matches_official_outputs(name: str) -> None:
     assert confidence.min() >= 0 and confidence.max() <= 1 + 1e-6
     if "log_conf" in g:
         log_uncertainty = out["log_uncertainty"][0, 0].numpy()
-        assert np.abs(log_uncertainty - g["log_conf"]).max() <= TOLERANCE_X_NOISE * noise["noise64_logconf"]
+        assert (
+            np.abs(log_uncertainty - g["log_conf"]).max()
+            <= TOLERANCE_X_NOISE * noise["noise64_logconf"]
+        )
         assert torch.allclose(out["uncertainty"], out["log_uncertainty"].exp())
     else:
         assert "uncertainty" not in out

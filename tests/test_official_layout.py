@@ -3,9 +3,10 @@
 import pytest
 import torch
 
-from fixtures import deterministic_official_state_dict, layouts
 from model_export import MVS2D, get_config, load_official_checkpoint
 from model_export.official import convert_official_state_dict, official_module_keys
+
+from fixtures import deterministic_official_state_dict, layouts
 
 VARIANTS = [name for name in layouts() if not name.startswith("_")]
 
@@ -48,4 +49,7 @@ def test_deterministic_weights_load_strictly(variant: str) -> None:
     assert trainable == layout["trainable_params"] - unused
     official = deterministic_official_state_dict(variant)
     assert torch.equal(model.refine.conv1.weight, official["conv_up.0.weight"])
-    assert torch.equal(model.depth_encoder.layer4[1].bn2.running_var, official["base_model2.layer4.1.bn2.running_var"])
+    assert torch.equal(
+        model.depth_encoder.layer4[1].bn2.running_var,
+        official["base_model2.layer4.1.bn2.running_var"],
+    )

@@ -1,0 +1,135 @@
+"""The numpy geometry contract: conventions, validation, relative poses, resizing."""
+
+import numpy as np
+import pytest
+
+from mvs2d_geometry import (
+    GeometryError,
+    as_per_view_intrinsics,
+    invert_rigid,
+    ref_from_source,
+    scale_intrinsics,
+    to_world_to_camera,
+    validate_intrinsics,
+    validate_poses,
+)
+
+from scenes import _axis_angle
+
+K = np.array([[500.0, 0, 320], [0, 510, 240], [0, 0, 1]])
+
+
+def rigid(angle_deg: float, t: tuple[float, float, float], axis=(0.3, 1.0, 0.2)) -> np.ndarray:
+    transform = np.eye(4)
+    a = np.asarray(axis) / np.linalg.norm(axis)
+    transform[:3, :3] = _axis_angle(a, np.deg2rad(angle_deg))
+    transform[:3, 3] = t
+    return transform
+
+
+POSES = np.stack([rigid(10, (1, 2, 3)), rigid(-5, (1.2, 2, 2.9)), rigid(20, (0.8, 2.1, 3))])
+
+
+def test_relative_pose_maps_source_points_into_reference_frames() -> None:
+    world_point = np.array([0.3, -0.2, 4.0, 1.0])
+    in_source = POSES[0] @ world_point
+    relative = ref_from_source(POSES)
+    for i in range(1, 3):
+        np.testing.assert_allclose(relative[i - 1] @ in_source, POSES[i] @ world_point, atol=1e-12)
+
+
+def test_camera_to_world_is_inverted() -> None:
+    c2w = invert_rigid(POSES)
+    np.testing.assert_allclose(to_world_to_camera(c2w, "camera_to_world"), POSES, atol=1e-12)
+
+
+def test_opengl_axes_flip_y_and_z_of_the_camera() -> None:
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])
+    gl_c2w = invert_rigid(POSES) @ flip  # camera axes: y up, z back
+    np.testing.assert_allclose(
+        to_world_to_camera(gl_c2w, "camera_to_world", axes="opengl"), POSES, atol=1e-12
+    )
+    gl_w2c = flip @ POSES
+    np.testing.assert_allclose(
+        to_world_to_camera(gl_w2c, "world_to_camera", axes="opengl"), POSES, atol=1e-12
+    )
+
+
+def test_unit_scale_converts_translations_to_metres() -> None:
+    millimetres = POSES.copy()
+    millimetres[:, :3, 3] *= 1000
+    np.testing.assert_allclose(
+        to_world_to_camera(millimetres, "world_to_camera", unit_scale=1e-3), POSES, atol=1e-12
+    )
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda p: p.__setitem__((1, 0, 0), np.nan), r"poses\[1\]: holds NaN or Inf"),
+        (lambda p: p.__setitem__((2, 0, 0), 1.5), r"poses\[2\]: rotation is not orthonormal"),
+        (lambda p: p.__setitem__((0, 3, 0), 0.2), r"poses\[0\]: last row must be"),
+        (
+            lambda p: p.__setitem__((1, slice(0, 3), 0), -p[1, :3, 0]),
+            r"poses\[1\]: rotation has determinant",
+        ),
+    ],
+)
+def test_bad_poses_are_refused_naming_the_view(mutate, message: str) -> None:
+    poses = POSES.copy()
+    mutate(poses)
+    with pytest.raises(GeometryError, match=message):
+        to_world_to_camera(poses, "world_to_camera")
+
+
+def test_pose_shape_and_options_are_checked() -> None:
+    with pytest.raises(GeometryError, match=r"poses: expected shape \[V, 4, 4\], got \[3, 3, 4\]"):
+        validate_poses(np.zeros((3, 3, 4)))
+    with pytest.raises(GeometryError, match="pose_convention: must be one of"):
+        to_world_to_camera(POSES, "extrinsics")  # type: ignore[arg-type]
+    with pytest.raises(GeometryError, match="axes: must be one of"):
+        to_world_to_camera(POSES, "world_to_camera", axes="unity")  # type: ignore[arg-type]
+    with pytest.raises(GeometryError, match="unit_scale: must be a finite number > 0"):
+        to_world_to_camera(POSES, "world_to_camera", unit_scale=0.0)
+    with pytest.raises(GeometryError, match=r"need \[V >= 2, 4, 4\]"):
+        ref_from_source(POSES[:1])
+
+
+def test_a_slightly_non_orthonormal_rotation_is_inverted_exactly() -> None:
+    poses = POSES.astype(np.float32).astype(np.float64)  # orthonormal only to ~1e-7
+    poses[:, :3, 3] *= 1000
+    np.testing.assert_allclose(
+        invert_rigid(poses) @ poses, np.broadcast_to(np.eye(4), poses.shape), atol=1e-12
+    )
+
+
+def test_intrinsics_shared_or_per_view() -> None:
+    assert as_per_view_intrinsics(K, 3).shape == (3, 3, 3)
+    per_view = np.stack([K, K * [[2], [2], [1]]])
+    np.testing.assert_array_equal(as_per_view_intrinsics(per_view, 2), per_view)
+    with pytest.raises(GeometryError, match="intrinsics: got 2 matrices for 3 views"):
+        as_per_view_intrinsics(per_view, 3)
+    with pytest.raises(GeometryError, match=r"intrinsics: expected shape \[3, 3\] or \[3, 3, 3\]"):
+        as_per_view_intrinsics(np.zeros((4, 4)), 3)
+
+
+@pytest.mark.parametrize(
+    ("k", "message"),
+    [
+        (
+            [[-500, 0, 320], [0, 500, 240], [0, 0, 1]],
+            r"intrinsics\[1\]: focal lengths must be > 0, got fx=-500",
+        ),
+        ([[500, 0, 320], [0, 500, 240], [0, 0, 0]], r"intrinsics\[1\]: not a pinhole matrix"),
+        ([[500, 0, np.inf], [0, 500, 240], [0, 0, 1]], r"intrinsics\[1\]: holds NaN or Inf"),
+    ],
+)
+def test_bad_intrinsics_are_refused_naming_the_view(k, message: str) -> None:
+    with pytest.raises(GeometryError, match=message):
+        validate_intrinsics(np.stack([K, np.asarray(k, dtype=float)]))
+
+
+def test_resizing_scales_rows_per_axis() -> None:
+    scaled = scale_intrinsics(K, (480, 640), (240, 160))
+    np.testing.assert_allclose(scaled, [[125, 0, 80], [0, 255, 120], [0, 0, 1]])
+    validate_intrinsics(scaled[None])
