@@ -1,0 +1,1 @@
+"""Synthetic posed multi-view data with exact depth, rendered in torch (CPU or CUDA)."""

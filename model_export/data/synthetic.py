@@ -1,0 +1,97 @@
+"""Synthetic multi-view samples: rendered views, exact depth, cameras, per-view camera effects.
+
+A sample is a pure function of its seed. Training seeds are ``0 .. TEST_SEED_BASE - 1``; the test
+split is the fixed seeds ``TEST_SEED_BASE + i``, never drawn in training.
+"""
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from model_export.data.render import render_view
+from model_export.data.scenes import camera_group, clutter_scene, room_scene
+
+TEST_SEED_BASE = 1_000_000_000
+
+
+def camera_effects(
+    image: torch.Tensor, rng: np.random.Generator, generator: torch.Generator
+) -> torch.Tensor:
+    """Per-view gain (with a slight colour cast), blur (30% of views) and sensor noise."""
+    gain = rng.uniform(0.8, 1.2) * rng.uniform(0.95, 1.05, size=3)
+    image = image * torch.tensor(gain, dtype=image.dtype, device=image.device).reshape(3, 1, 1)
+    if rng.random() < 0.3:
+        sigma = rng.uniform(0.3, 1.0)
+        taps = torch.arange(-2, 3, dtype=image.dtype, device=image.device)
+        kernel = torch.exp(-(taps**2) / (2 * sigma**2))
+        kernel = kernel / kernel.sum()
+        image = F.conv2d(
+            F.pad(image[:, None], (2, 2, 0, 0), mode="replicate"), kernel.reshape(1, 1, 1, 5)
+        )
+        image = F.conv2d(F.pad(image, (0, 0, 2, 2), mode="replicate"), kernel.reshape(1, 1, 5, 1))[
+            :, 0
+        ]
+    sigma = rng.uniform(0.0, 0.02)
+    noise = torch.randn(image.shape, generator=generator).to(image.device)
+    return (image + sigma * noise).clamp(0, 1)
+
+
+def render_sample(
+    seed: int,
+    views: int = 3,
+    size: tuple[int, int] = (192, 256),
+    device: str = "cpu",
+    with_camera_effects: bool = True,
+) -> dict[str, torch.Tensor]:
+    """One posed multi-view sample (``with_camera_effects=False``: the bare, photo-consistent
+    renders).
+
+    Returns:
+        ``images`` [V, 3, H, W] in [0, 1] (source first), ``depths`` [V, H, W] z-depth in metres
+        (0 where nothing was hit), ``intrinsics`` [V, 3, 3], ``world_to_camera`` [V, 4, 4]
+        float64, ``kind`` (0 room, 1 clutter).
+    """
+    rng = np.random.default_rng(seed)
+    generator = torch.Generator().manual_seed(seed)
+    kind = int(rng.integers(2))
+    scene, layout = (room_scene if kind == 0 else clutter_scene)(rng, generator)
+    cameras = camera_group(rng, scene, layout, views, size)
+    scene = scene.to(device)
+    images, depths = [], []
+    for k, extrinsics in zip(cameras.intrinsics, cameras.world_to_camera, strict=True):
+        image, depth = render_view(scene, k.to(device), extrinsics.float().to(device), size)
+        images.append(camera_effects(image, rng, generator) if with_camera_effects else image)
+        depths.append(depth)
+    return {
+        "images": torch.stack(images).cpu(),
+        "depths": torch.stack(depths).cpu(),
+        "intrinsics": cameras.intrinsics,
+        "world_to_camera": cameras.world_to_camera,
+        "kind": torch.tensor(kind),
+    }
+
+
+class SyntheticDataset(torch.utils.data.Dataset):
+    """``split="train"``: sample i has seed ``offset + i``; ``"test"``: seed TEST_SEED_BASE + i."""
+
+    def __init__(
+        self,
+        split: str,
+        length: int,
+        views: int = 3,
+        size: tuple[int, int] = (192, 256),
+        offset: int = 0,
+    ) -> None:
+        if split not in ("train", "test"):
+            raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+        base = TEST_SEED_BASE if split == "test" else offset
+        if split == "train" and offset + length > TEST_SEED_BASE:
+            raise ValueError("training seeds would reach the test split")
+        self.seeds = range(base, base + length)
+        self.views, self.size = views, size
+
+    def __len__(self) -> int:
+        return len(self.seeds)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        return render_sample(self.seeds[index], self.views, self.size)

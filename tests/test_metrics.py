@@ -1,0 +1,31 @@
+"""The paper's depth metrics against a hand-computed case."""
+
+import math
+
+import numpy as np
+import pytest
+
+from model_export.metrics import METRIC_NAMES, depth_metrics, mean_metrics
+
+
+def test_hand_computed_case() -> None:
+    gt = np.array([1.0, 2.0, 4.0, 0.0, 20.0])  # the last two are outside [0.5, 10]: ignored
+    pred = np.array([1.5, 2.0, 3.0, 7.0, 1.0])
+    m = depth_metrics(pred, gt, 0.5, 10.0)
+    # valid: (1.5, 1), (2, 2), (3, 4)
+    assert m["abs_rel"] == pytest.approx((0.5 / 1 + 0 + 1 / 4) / 3)
+    assert m["sq_rel"] == pytest.approx((0.25 / 1 + 0 + 1 / 4) / 3)
+    assert m["rmse"] == pytest.approx(math.sqrt((0.25 + 0 + 1) / 3))
+    assert m["abs_diff"] == pytest.approx(0.5)
+    assert m["log10"] == pytest.approx((math.log10(1.5) + 0 + math.log10(4 / 3)) / 3)
+    assert m["rmse_log"] == pytest.approx(math.sqrt((math.log(1.5) ** 2 + math.log(0.75) ** 2) / 3))
+    assert m["delta_1.25"] == pytest.approx(1 / 3)  # ratios 1.5, 1, 1.333
+    assert m["delta_1.25^2"] == pytest.approx(1.0)
+    assert m["thre@0.1"] == pytest.approx(1 / 3)
+
+
+def test_no_valid_pixels_gives_nan_and_mean_skips_it() -> None:
+    empty = depth_metrics(np.ones(3), np.zeros(3), 0.5, 10)
+    assert all(math.isnan(empty[name]) for name in METRIC_NAMES)
+    full = depth_metrics(np.ones(3), np.ones(3), 0.5, 10)
+    assert mean_metrics([empty, full])["abs_rel"] == 0.0

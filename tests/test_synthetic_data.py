@@ -1,0 +1,74 @@
+"""The renderer: deterministic, exact depth, photo-consistent views, held-out test seeds."""
+
+import numpy as np
+import pytest
+import torch
+
+from model_export.data.render import cast_rays
+from model_export.data.scenes import clutter_scene, room_scene
+from model_export.data.synthetic import TEST_SEED_BASE, SyntheticDataset, render_sample
+from model_export.epipolar import project_to_references, sample_references
+from mvs2d_geometry import invert_rigid, ref_from_source
+
+SIZE = (48, 64)
+
+
+def test_same_seed_same_sample() -> None:
+    a, b, c = render_sample(7, size=SIZE), render_sample(7, size=SIZE), render_sample(8, size=SIZE)
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+    assert not torch.equal(a["images"], c["images"])
+
+
+def test_test_split_is_disjoint_from_training() -> None:
+    test = SyntheticDataset("test", 5)
+    assert min(test.seeds) == TEST_SEED_BASE
+    with pytest.raises(ValueError, match="reach the test split"):
+        SyntheticDataset("train", 10, offset=TEST_SEED_BASE - 5)
+
+
+@pytest.mark.parametrize("seed", [3, 4, 11, 12])
+def test_depth_is_exact_across_views(seed: int) -> None:
+    """Lift source pixels to 3-D with the rendered depth; a ray from each reference camera to the
+    point hits a surface exactly there, or (occluded) nearer, never beyond."""
+    sample = render_sample(seed, size=SIZE)
+    rng = np.random.default_rng(seed)
+    kind = int(rng.integers(2))
+    scene, _ = (room_scene if kind == 0 else clutter_scene)(
+        rng, torch.Generator().manual_seed(seed)
+    )
+    k = sample["intrinsics"][0].double()
+    e = sample["world_to_camera"].double()
+    depth = sample["depths"][0].double()
+    v, u = torch.meshgrid(torch.arange(SIZE[0]), torch.arange(SIZE[1]), indexing="ij")
+    pixels = torch.stack([u.flatten(), v.flatten(), torch.ones(u.numel())], -1).double()
+    camera_points = (pixels @ torch.linalg.inv(k).T) * depth.flatten()[:, None]
+    c2w = torch.from_numpy(invert_rigid(e[0].numpy()))
+    world = camera_points @ c2w[:3, :3].T + c2w[:3, 3]
+    for view in range(1, e.shape[0]):
+        centre = torch.from_numpy(invert_rigid(e[view].numpy()))[:3, 3]
+        rays = world - centre
+        hits = cast_rays(scene, centre.float().expand(len(rays), 3), rays.float())
+        assert (hits.t > 1 + 1e-4).float().mean() < 0.005
+        assert ((hits.t - 1).abs() < 1e-4).float().mean() > 0.5  # most points are visible
+
+
+def test_views_are_photo_consistent() -> None:
+    """Warping bare references into the source with the true depth reproduces it (up to texture
+    interpolation; medians, since occluded pixels cannot match), far better than a constant-depth
+    guess."""
+    errors, controls = [], []
+    for seed in (1, 2, 5):
+        sample = render_sample(seed, size=(96, 128), with_camera_effects=False)
+        relative = torch.from_numpy(ref_from_source(sample["world_to_camera"].numpy())).float()
+        k = sample["intrinsics"]
+        for depth, out in ((sample["depths"][0], errors), (torch.full((96, 128), 3.0), controls)):
+            grid, outside = project_to_references(
+                k[None, 0], k[None, 1:], relative[None], depth[None, None], (96, 128), (96, 128)
+            )
+            warped = sample_references(sample["images"][None, 1:], grid)[0, :, :, 0]
+            inside = ~outside[0, :, 0]
+            error = (warped - sample["images"][:1]).abs().mean(1)
+            out.append(error[inside].median().item())
+    assert np.mean(errors) < 0.01
+    assert np.mean(errors) < 0.3 * np.mean(controls)
