@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from mvs2d_geometry import ref_from_source
+from mvs2d_contract import ref_from_source
 
 
 def network_inputs(

@@ -81,7 +81,7 @@ def deterministic_official_state_dict(variant: str, gain: float = 2.2, quad: flo
 
 def golden_inputs(g: dict[str, np.ndarray]) -> tuple[torch.Tensor, ...]:
     """(source, references, intrinsics, ref_from_source) as the goldens were fed, batch 1."""
-    from mvs2d_geometry import ref_from_source
+    from mvs2d_contract import ref_from_source
 
     images = torch.from_numpy(g["images"]).permute(0, 3, 1, 2).float() / 255.0  # [V, 3, H, W]
     views = images.shape[0]

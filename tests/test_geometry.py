@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mvs2d_geometry import (
+from mvs2d_contract import (
     GeometryError,
     as_per_view_intrinsics,
     invert_rigid,

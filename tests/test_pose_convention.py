@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from model_export.epipolar import project_to_references, sample_references
-from mvs2d_geometry import ref_from_source, to_world_to_camera
+from mvs2d_contract import ref_from_source, to_world_to_camera
 
 from fixtures import scannet_frames
 

@@ -8,7 +8,7 @@ from model_export.data.render import cast_rays
 from model_export.data.scenes import clutter_scene, room_scene
 from model_export.data.synthetic import TEST_SEED_BASE, SyntheticDataset, render_sample
 from model_export.epipolar import project_to_references, sample_references
-from mvs2d_geometry import invert_rigid, ref_from_source
+from mvs2d_contract import invert_rigid, ref_from_source
 
 SIZE = (48, 64)
 

@@ -10,7 +10,7 @@ from typing import Literal
 
 import numpy as np
 
-from mvs2d_geometry.errors import GeometryError
+from mvs2d_contract.errors import GeometryError
 
 PoseConvention = Literal["world_to_camera", "camera_to_world"]
 Axes = Literal["opencv", "opengl"]

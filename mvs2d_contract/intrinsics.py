@@ -8,7 +8,7 @@ MVS2D weights were trained with).
 
 import numpy as np
 
-from mvs2d_geometry.errors import GeometryError
+from mvs2d_contract.errors import GeometryError
 
 _FIELD = "intrinsics"
 

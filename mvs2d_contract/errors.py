@@ -1,8 +1,9 @@
-"""The one error type of the geometry contract."""
+"""Errors of the contract: bad input that names the field and, where known, the view."""
 
 
-class GeometryError(ValueError):
-    """Invalid cameras: names the field (``"poses"``, ``"intrinsics"``) and, where known, the view.
+class InputError(ValueError):
+    """Invalid input: names the field (``"poses"``, ``"intrinsics"``, ``"references"``) and,
+    where known, the view (0 = source).
 
     ``str(err)`` reads like ``poses[2]: rotation is not orthonormal (max |R^T R - I| = 0.31)``.
     """
@@ -13,3 +14,7 @@ class GeometryError(ValueError):
         self.problem = problem
         where = field if view is None else f"{field}[{view}]"
         super().__init__(f"{where}: {problem}")
+
+
+class GeometryError(InputError):
+    """Invalid cameras: intrinsics, poses or their conventions."""

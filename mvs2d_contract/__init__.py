@@ -1,4 +1,4 @@
-"""The geometry contract shared by training and serving (numpy only).
+"""The contract between training and serving (numpy only): geometry and the ONNX model format.
 
 Conventions (see docs/geometry.md):
 - pixels: u right, v down, origin at the centre of the top-left pixel;
@@ -7,13 +7,13 @@ Conventions (see docs/geometry.md):
 - the network consumes ``ref_from_source[i] = E_i @ inv(E_0)`` (E = world_to_camera), float64.
 """
 
-from mvs2d_geometry.errors import GeometryError
-from mvs2d_geometry.intrinsics import (
+from mvs2d_contract.errors import GeometryError, InputError
+from mvs2d_contract.intrinsics import (
     as_per_view_intrinsics,
     scale_intrinsics,
     validate_intrinsics,
 )
-from mvs2d_geometry.poses import (
+from mvs2d_contract.poses import (
     AXES,
     POSE_CONVENTIONS,
     invert_rigid,
@@ -26,6 +26,7 @@ __all__ = [
     "AXES",
     "POSE_CONVENTIONS",
     "GeometryError",
+    "InputError",
     "as_per_view_intrinsics",
     "invert_rigid",
     "ref_from_source",

@@ -1,0 +1,205 @@
+"""``mvs2d-export``: trace the network to ONNX under the contract in ``mvs2d_contract.onnx_io``.
+
+The graph has B, N, H and W dynamic (H, W multiples of 32), GridSample on 4-D tensors only, no
+matrix inverse, opset 17. The export verifies itself: ``onnx.checker``, then onnxruntime against
+PyTorch on random scenes at N = 1, 2, 5 and two resolutions; past the tolerance it fails loudly.
+"""
+
+import argparse
+import copy
+import sys
+import tempfile
+import warnings
+from pathlib import Path
+
+import numpy as np
+import onnx
+import torch
+from torch import nn
+
+from model_export.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_metadata
+from model_export.config import VARIANTS
+from model_export.mvs2d import MVS2D
+from model_export.official import load_official_checkpoint
+from mvs2d_contract.onnx_io import INPUTS, ModelMetadata
+
+OPSET = 17
+VERIFY_CASES: tuple[tuple[int, int, int], ...] = (
+    (1, 96, 128),
+    (2, 96, 128),
+    (5, 64, 160),
+    (2, 128, 96),
+)
+"""(references, height, width) of the self-check scenes."""
+VERIFY_TOLERANCE = 1e-3
+"""Max |onnxruntime - torch| allowed, relative to the depth range."""
+
+
+class _Exported(nn.Module):
+    """The network with the contract's positional outputs."""
+
+    def __init__(self, model: MVS2D) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, source, references, intrinsics, ref_from_source):  # noqa: ANN001, ANN201
+        out = self.model(source, references, intrinsics, ref_from_source)
+        names = output_names(self.model)
+        return tuple(out[name] for name in names)
+
+
+def output_names(model: MVS2D) -> tuple[str, ...]:
+    return (
+        ("depth", "confidence", "uncertainty")
+        if model.config.confidence_head
+        else ("depth", "confidence")
+    )
+
+
+def model_metadata(model: MVS2D, training_data: str, weights: str) -> ModelMetadata:
+    c = model.config
+    return ModelMetadata(
+        variant=c.variant,
+        attention_layers=c.attention_layers,
+        min_depth=c.min_depth,
+        max_depth=c.max_depth,
+        depth_unit="mm" if c.variant == "dtu" else "m",
+        num_hypotheses=c.num_hypotheses,
+        trained_views=c.trained_views,
+        training_resolution=c.training_resolution,
+        training_data=training_data,
+        weights=weights,
+        outputs=output_names(model),
+    )
+
+
+def random_inputs(references: int, height: int, width: int, seed: int, unit: float = 1.0) -> tuple:
+    """A scene with plausible cameras: ScanNet-like K, references 5-30 cm (x unit) away."""
+    rng = np.random.default_rng(seed)
+    images = rng.random((1, references + 1, 3, height, width), dtype=np.float32)
+    k = np.array(
+        [[0.9 * width, 0, width / 2], [0, 0.9 * width, height / 2], [0, 0, 1]], dtype=np.float32
+    )
+    transforms = np.repeat(np.eye(4, dtype=np.float32)[None], references, 0)
+    for i in range(references):
+        angle = np.deg2rad(rng.uniform(-5, 5))
+        transforms[i, :2, :2] = [[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]]
+        transforms[i, :3, 3] = rng.uniform(-0.3, 0.3, 3) * unit
+    return (
+        images[:, 0],
+        images[:, 1:],
+        np.repeat(k[None, None], references + 1, 1),
+        transforms[None],
+    )
+
+
+def export_onnx(model: MVS2D, out: Path, metadata: ModelMetadata) -> None:
+    """Trace ``model`` (eval mode, fp32) to ``out`` with ``metadata`` as metadata_props.
+
+    The tracer leaves modules in its own state, so a copy is traced and ``model`` is untouched.
+    """
+    model = copy.deepcopy(model).float().eval()
+    names = output_names(model)
+    example = tuple(torch.from_numpy(x) for x in random_inputs(2, 64, 96, seed=0))
+    axes = {
+        "source": {0: "batch", 2: "height", 3: "width"},
+        "references": {0: "batch", 1: "references", 3: "height", 4: "width"},
+        "intrinsics": {0: "batch", 1: "views"},
+        "ref_from_source": {0: "batch", 1: "references"},
+    }
+    axes.update({name: {0: "batch", 2: "height", 3: "width"} for name in names})
+    with tempfile.TemporaryDirectory() as folder, warnings.catch_warnings():
+        # Known and harmless: the TorchScript exporter is "legacy" (the dynamo one does not take
+        # this graph's dynamic shapes yet), and strided Slices are left unfolded.
+        warnings.filterwarnings("ignore", message=".*legacy TorchScript-based ONNX export.*")
+        warnings.filterwarnings("ignore", message="Constant folding - Only steps=1.*")
+        traced = Path(folder) / "model.onnx"
+        torch.onnx.export(
+            _Exported(model).eval(),
+            example,
+            str(traced),
+            dynamo=False,
+            opset_version=OPSET,
+            input_names=list(INPUTS),
+            output_names=list(names),
+            dynamic_axes=axes,
+        )
+        graph = onnx.load(str(traced))
+    for key, value in metadata.to_props().items():
+        entry = graph.metadata_props.add()
+        entry.key, entry.value = key, value
+    graph.producer_name = "mvs2d-export"
+    onnx.checker.check_model(graph, full_check=True)
+    onnx.save(graph, str(out))
+
+
+def verify_onnx(model: MVS2D, path: Path, threads: int = 0) -> float:
+    """Max |onnxruntime - torch| over :data:`VERIFY_CASES`, relative to the depth range.
+
+    Raises RuntimeError past :data:`VERIFY_TOLERANCE`.
+    """
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    names = output_names(model)
+    graph_inputs = [i.name for i in session.get_inputs()]
+    unit = 1000.0 if model.config.variant == "dtu" else 1.0
+    span = model.config.max_depth - model.config.min_depth
+    worst = 0.0
+    for seed, (references, height, width) in enumerate(VERIFY_CASES):
+        inputs = random_inputs(references, height, width, seed=seed + 1, unit=unit)
+        feed = {k: v for k, v in zip(INPUTS, inputs, strict=True) if k in graph_inputs}
+        ours = session.run(list(names), feed)
+        with torch.inference_mode():
+            theirs = model(*(torch.from_numpy(x) for x in inputs))
+        for name, value in zip(names, ours, strict=True):
+            scale = span if name in ("depth", "uncertainty") else 1.0
+            diff = float(np.abs(value - theirs[name].numpy()).max()) / scale
+            case = f"N={references} {height}x{width} {name}"
+            print(f"verify {case}: max |onnxruntime - torch| = {diff * scale:.3g}")
+            worst = max(worst, diff)
+    if worst > VERIFY_TOLERANCE:
+        raise RuntimeError(
+            f"onnxruntime differs from PyTorch by {worst:.3g} of the depth range "
+            f"(tolerance {VERIFY_TOLERANCE}): the export is wrong"
+        )
+    return worst
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="mvs2d-export", description="Export MVS2D to ONNX.")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--official-checkpoint", type=Path, help="original release model.pth")
+    source.add_argument("--checkpoint", type=Path, help="mvs2d safetensors checkpoint")
+    parser.add_argument("--variant", choices=sorted(VARIANTS), help="with --official-checkpoint")
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--training-data", help="what the weights were trained on (metadata)")
+    args = parser.parse_args(argv)
+    try:
+        if args.official_checkpoint:
+            if not args.variant:
+                parser.error("--official-checkpoint needs --variant")
+            model = load_official_checkpoint(args.official_checkpoint, args.variant)
+            weights = f"original MVS2D release checkpoint {args.official_checkpoint.name}"
+            training_data = args.training_data or {"dtu": "DTU", "demon": "DeMoN"}.get(
+                args.variant, "ScanNet"
+            )
+        else:
+            model = load_checkpoint(args.checkpoint)
+            metadata = read_checkpoint_metadata(args.checkpoint)
+            weights = metadata.get("weights", f"mvs2d checkpoint {args.checkpoint.name}")
+            training_data = args.training_data or metadata.get("training_data", "unknown")
+    except CheckpointError as err:
+        print(f"mvs2d-export: {err}", file=sys.stderr)
+        return 2
+    export_onnx(model, args.out, model_metadata(model, training_data, weights))
+    try:
+        worst = verify_onnx(model, args.out)
+    except RuntimeError as err:
+        print(f"mvs2d-export: {err}", file=sys.stderr)
+        args.out.unlink()
+        return 1
+    print(f"wrote {args.out}: verified against PyTorch, worst {worst:.2e} of the depth range")
+    return 0

@@ -1,0 +1,1 @@
+"""The runtime: onnxruntime depth engine (and, later, the HTTP service). Never imports torch."""

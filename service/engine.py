@@ -1,0 +1,290 @@
+"""The depth engine: an ONNX MVS2D model run by onnxruntime (numpy only, no torch).
+
+``DepthEngine.estimate`` takes decoded images (any size; each view may differ), intrinsics and
+poses in either convention, and returns depth and confidence at the source image's size. The
+steps are exposed separately (``prepare``, ``infer``, ``finish``) so that a server can batch the
+inference of requests of the same shape.
+"""
+
+import hashlib
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+
+from mvs2d_contract import (
+    InputError,
+    as_per_view_intrinsics,
+    ref_from_source,
+    to_world_to_camera,
+    validate_intrinsics,
+)
+from mvs2d_contract.onnx_io import (
+    DEPTH_UNITS,
+    ContractError,
+    ModelMetadata,
+    check_signature,
+)
+from service.preprocess import (
+    as_float_rgb,
+    check_working_resolution,
+    default_working_resolution,
+    resize_output,
+    resize_view,
+)
+
+GRAPH_OPTIMIZATION = {
+    "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+    "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+    "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+    "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+}
+EXECUTION_MODE = {
+    "sequential": ort.ExecutionMode.ORT_SEQUENTIAL,
+    "parallel": ort.ExecutionMode.ORT_PARALLEL,
+}
+
+
+@dataclass(frozen=True)
+class EngineOptions:
+    """onnxruntime session settings (see docs/engine.md for how the defaults were chosen)."""
+
+    intra_op_threads: int = 0
+    """Threads inside one operator; 0 = one per core."""
+    inter_op_threads: int = 1
+    graph_optimization: str = "all"
+    execution_mode: str = "sequential"
+    output_interpolation: str = "nearest"
+    """How depth/confidence go back to the source size: ``nearest`` (no mixed depths at edges)
+    or ``bilinear``."""
+    max_references: int = 16
+    warmup: bool = True
+
+
+@dataclass
+class PreparedInput:
+    """One request at the working resolution, batch axis of 1, plus what ``finish`` needs."""
+
+    feed: dict[str, np.ndarray]
+    source_size: tuple[int, int]
+    working_resolution: tuple[int, int]
+    depth_scale: float
+    """Caller units per model depth unit."""
+    timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def shape_key(self) -> tuple[tuple[int, ...], ...]:
+        """Requests with equal keys can share one batched inference."""
+        return tuple(v.shape for v in self.feed.values())
+
+
+@dataclass
+class DepthResult:
+    """Depth (caller units), confidence in [0, 1] and, where the model has it, uncertainty
+    (caller units), each [h, w] float32 at the source image's size."""
+
+    depth: np.ndarray
+    confidence: np.ndarray
+    uncertainty: np.ndarray | None
+    working_resolution: tuple[int, int]
+    timings: dict[str, float]
+
+
+class DepthEngine:
+    """Loads an mvs2d ONNX model, checks it against the contract, and warms it up once."""
+
+    def __init__(self, model_path: str | Path, options: EngineOptions | None = None) -> None:
+        self.options = options or EngineOptions()
+        self.path = Path(model_path)
+        if not self.path.is_file():
+            raise ContractError(f"model file {self.path} does not exist")
+        try:
+            model = onnx.load(str(self.path), load_external_data=False)
+        except Exception as err:  # protobuf raises several types for corrupt files
+            raise ContractError(
+                f"model file {self.path} is not a readable ONNX model: {err}"
+            ) from err
+        self.metadata = ModelMetadata.from_props({p.key: p.value for p in model.metadata_props})
+        self.session = self._session()
+        ranks = {i.name: len(i.shape) for i in self.session.get_inputs()}
+        self.output_names = [o.name for o in self.session.get_outputs()]
+        check_signature(ranks, self.output_names, self.metadata)
+        self.input_names = list(ranks)
+        self.model_id = f"{self.metadata.variant}-{_sha256(self.path)[:12]}"
+        if self.options.warmup:
+            self._warm_up()
+
+    @property
+    def provider(self) -> str:
+        """The execution provider actually running (onnxruntime falls back silently)."""
+        return self.session.get_providers()[0]
+
+    @property
+    def multi_view(self) -> bool:
+        return bool(self.metadata.attention_layers)
+
+    def _session(self) -> ort.InferenceSession:
+        o = self.options
+        if o.graph_optimization not in GRAPH_OPTIMIZATION:
+            raise ValueError(f"graph_optimization must be one of {list(GRAPH_OPTIMIZATION)}")
+        if o.execution_mode not in EXECUTION_MODE:
+            raise ValueError(f"execution_mode must be one of {list(EXECUTION_MODE)}")
+        if o.output_interpolation not in ("nearest", "bilinear"):
+            raise ValueError("output_interpolation must be 'nearest' or 'bilinear'")
+        settings = ort.SessionOptions()
+        settings.intra_op_num_threads = o.intra_op_threads or (os.cpu_count() or 1)
+        settings.inter_op_num_threads = o.inter_op_threads
+        settings.graph_optimization_level = GRAPH_OPTIMIZATION[o.graph_optimization]
+        settings.execution_mode = EXECUTION_MODE[o.execution_mode]
+        return ort.InferenceSession(str(self.path), settings, providers=["CPUExecutionProvider"])
+
+    def _warm_up(self) -> None:
+        height, width = self.metadata.training_resolution
+        views = max(2, self.metadata.trained_views) if self.multi_view else 1
+        image = np.full((height, width, 3), 0.5, dtype=np.float32)
+        k = np.array([[0.9 * width, 0, width / 2], [0, 0.9 * width, height / 2], [0, 0, 1]])
+        poses = np.repeat(np.eye(4)[None], views, 0)
+        poses[1:, 0, 3] = 0.1
+        self.estimate(image, [image] * (views - 1), k, poses, "world_to_camera")
+
+    def prepare(
+        self,
+        source: np.ndarray,
+        references: list[np.ndarray],
+        intrinsics: np.ndarray,
+        poses: np.ndarray,
+        pose_convention: str,
+        axes: str = "opencv",
+        unit_scale: float = 1.0,
+        working_resolution: tuple[int, int] | None = None,
+    ) -> PreparedInput:
+        """Validate and convert one request (see :meth:`estimate` for the arguments)."""
+        started = time.perf_counter()
+        if self.multi_view and not references:
+            raise InputError("references", "this model needs at least one reference image")
+        if len(references) > self.options.max_references:
+            raise InputError(
+                "references", f"{len(references)} given; at most {self.options.max_references}"
+            )
+        images = [as_float_rgb(source, "source", None)]
+        images += [as_float_rgb(r, "references", i) for i, r in enumerate(references)]
+        views = len(images)
+        k = as_per_view_intrinsics(intrinsics, views)
+        validate_intrinsics(k)
+        p = np.asarray(poses, dtype=np.float64)
+        if p.ndim != 3 or p.shape[0] != views:
+            raise InputError(
+                "poses",
+                f"expected one 4x4 pose per view ({views}, source first), got {list(p.shape)}",
+            )
+        world_to_camera = to_world_to_camera(p, pose_convention, axes, unit_scale)
+        per_metre = DEPTH_UNITS[self.metadata.depth_unit]
+        world_to_camera[:, :3, 3] *= per_metre
+        size = (
+            check_working_resolution(working_resolution)
+            if working_resolution is not None
+            else default_working_resolution(
+                images[0].shape[:2], int(np.prod(self.metadata.training_resolution))
+            )
+        )
+        resized = [resize_view(image, kv, size) for image, kv in zip(images, k, strict=True)]
+        stacked = np.stack([r[0] for r in resized])
+        feed = {
+            "source": stacked[None, 0],
+            "references": stacked[None, 1:],
+            "intrinsics": np.stack([r[1] for r in resized]).astype(np.float32)[None],
+            "ref_from_source": ref_from_source(world_to_camera).astype(np.float32)[None]
+            if views > 1
+            else None,
+        }
+        feed = {name: feed[name] for name in self.input_names}
+        return PreparedInput(
+            feed=feed,
+            source_size=images[0].shape[:2],
+            working_resolution=size,
+            depth_scale=1.0 / (per_metre * unit_scale),
+            timings={"preprocess": time.perf_counter() - started},
+        )
+
+    def infer(self, batch: list[PreparedInput]) -> list[dict[str, np.ndarray]]:
+        """Run one session call over requests with the same ``shape_key``; per-request outputs."""
+        keys = {item.shape_key for item in batch}
+        if len(keys) != 1:
+            raise ValueError(f"a batch must share one input shape, got {sorted(keys)}")
+        started = time.perf_counter()
+        feed = {
+            name: np.concatenate([item.feed[name] for item in batch]) for name in self.input_names
+        }
+        outputs = self.session.run(self.output_names, feed)
+        elapsed = time.perf_counter() - started
+        for item in batch:
+            item.timings["inference"] = elapsed
+        return [
+            {name: out[i, 0] for name, out in zip(self.output_names, outputs, strict=True)}
+            for i in range(len(batch))
+        ]
+
+    def finish(self, item: PreparedInput, outputs: dict[str, np.ndarray]) -> DepthResult:
+        """Back to the source size and the caller's units."""
+        started = time.perf_counter()
+        mode = self.options.output_interpolation
+        resize = lambda name: resize_output(outputs[name], item.source_size, mode)  # noqa: E731
+        uncertainty = resize("uncertainty") * item.depth_scale if "uncertainty" in outputs else None
+        result = DepthResult(
+            depth=(resize("depth") * item.depth_scale).astype(np.float32),
+            confidence=resize("confidence").astype(np.float32),
+            uncertainty=None if uncertainty is None else uncertainty.astype(np.float32),
+            working_resolution=item.working_resolution,
+            timings=dict(item.timings),
+        )
+        result.timings["postprocess"] = time.perf_counter() - started
+        return result
+
+    def estimate(
+        self,
+        source: np.ndarray,
+        references: list[np.ndarray],
+        intrinsics: np.ndarray,
+        poses: np.ndarray,
+        pose_convention: str,
+        axes: str = "opencv",
+        unit_scale: float = 1.0,
+        working_resolution: tuple[int, int] | None = None,
+    ) -> DepthResult:
+        """Depth of ``source``.
+
+        Args:
+            source: [h, w, 3] RGB (or [h, w] grey), uint8, uint16 or float in [0, 1].
+            references: the other views, each of any size.
+            intrinsics: [3, 3] shared, or [V, 3, 3] one per view (source first), in pixels of
+                each view's own image.
+            poses: [V, 4, 4], source first, in ``pose_convention`` (``world_to_camera`` or
+                ``camera_to_world``) and ``axes`` (``opencv`` or ``opengl``).
+            unit_scale: metres per caller unit (translations and the returned depth are in
+                caller units).
+            working_resolution: (H, W) multiples of 32; default: the model's training pixel
+                count at the source's aspect ratio.
+        """
+        item = self.prepare(
+            source,
+            references,
+            intrinsics,
+            poses,
+            pose_convention,
+            axes,
+            unit_scale,
+            working_resolution,
+        )
+        return self.finish(item, self.infer([item])[0])
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()

@@ -1,0 +1,163 @@
+"""The onnxruntime engine on real frames: conventions, any image size, no torch needed."""
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mvs2d_contract import InputError, invert_rigid
+from mvs2d_contract.onnx_io import ContractError
+from service.engine import DepthEngine, EngineOptions
+
+from fixtures import golden, scannet_frames, sensitivity
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def engine(exported_models) -> DepthEngine:
+    return DepthEngine(exported_models("scannet"), EngineOptions(intra_op_threads=2))
+
+
+@pytest.fixture(scope="module")
+def frames() -> dict:
+    return scannet_frames()
+
+
+def run(engine: DepthEngine, frames: dict, poses: np.ndarray, convention: str, **kwargs):
+    images = frames["images"]
+    return engine.estimate(images[0], list(images[1:]), frames["K"], poses, convention, **kwargs)
+
+
+def test_the_engine_reproduces_the_golden(exported_models) -> None:
+    g = golden("golden_scannet.npz")
+    engine = DepthEngine(exported_models("scannet"), EngineOptions(warmup=False))
+    images = g["images"]
+    result = engine.estimate(
+        images[0],
+        list(images[1:]),
+        g["K"],
+        g["poses_fed"],
+        "world_to_camera",
+        working_resolution=(96, 128),
+    )
+    assert (
+        np.abs(result.depth - g["depth"]).max()
+        <= 50 * sensitivity()["golden_scannet.npz"]["noise64_full"]
+    )
+
+
+def test_pose_conventions_and_axes_agree(engine: DepthEngine, frames: dict) -> None:
+    w2c = frames["poses"]
+    direct = run(engine, frames, w2c, "world_to_camera")
+    assert direct.depth.shape == (480, 640) and direct.working_resolution == (480, 640)
+    c2w = invert_rigid(w2c)
+    np.testing.assert_allclose(
+        run(engine, frames, c2w, "camera_to_world").depth, direct.depth, atol=1e-4
+    )
+    flip = np.diag([1.0, -1.0, -1.0, 1.0])
+    np.testing.assert_allclose(
+        run(engine, frames, c2w @ flip, "camera_to_world", axes="opengl").depth,
+        direct.depth,
+        atol=1e-4,
+    )
+    np.testing.assert_allclose(
+        run(engine, frames, flip @ w2c, "world_to_camera", axes="opengl").depth,
+        direct.depth,
+        atol=1e-4,
+    )
+    wrong = run(engine, frames, w2c, "camera_to_world")
+    assert np.abs(wrong.depth - direct.depth).max() > 0.05
+
+
+def test_caller_units_round_trip(engine: DepthEngine, frames: dict) -> None:
+    metres = run(engine, frames, frames["poses"], "world_to_camera")
+    millimetres = frames["poses"].copy()
+    millimetres[:, :3, 3] *= 1000
+    in_mm = run(engine, frames, millimetres, "world_to_camera", unit_scale=1e-3)
+    np.testing.assert_allclose(in_mm.depth, metres.depth * 1000, rtol=1e-4, atol=0.1)
+
+
+def test_any_image_size_comes_back_at_that_size(engine: DepthEngine, frames: dict) -> None:
+    import cv2
+
+    images = frames["images"]
+    odd = cv2.resize(images[0], (741, 500), interpolation=cv2.INTER_AREA)
+    k_odd = frames["K"] * [[741 / 640], [500 / 480], [1]]
+    k = np.stack([k_odd, frames["K"], frames["K"]])
+    result = engine.estimate(odd, list(images[1:]), k, frames["poses"], "world_to_camera")
+    assert result.depth.shape == (500, 741) and result.confidence.shape == (500, 741)
+    assert result.working_resolution[0] % 32 == 0 and result.working_resolution[1] % 32 == 0
+    assert np.isfinite(result.depth).all()
+    assert set(result.timings) == {"preprocess", "inference", "postprocess"}
+
+
+def test_bad_inputs_name_the_field(engine: DepthEngine, frames: dict) -> None:
+    images, k, poses = frames["images"], frames["K"], frames["poses"]
+    with pytest.raises(InputError, match=r"poses: expected one 4x4 pose per view \(3"):
+        engine.estimate(images[0], list(images[1:]), k, poses[:2], "world_to_camera")
+    with pytest.raises(InputError, match=r"references: this model needs at least one"):
+        engine.estimate(images[0], [], k, poses[:1], "world_to_camera")
+    with pytest.raises(InputError, match=r"references\[1\]: expected an \[h, w, 3\]"):
+        engine.estimate(images[0], [images[1], images[2][..., :2]], k, poses, "world_to_camera")
+    with pytest.raises(
+        InputError, match=r"working_resolution: height 100 must be a multiple of 32"
+    ):
+        engine.estimate(
+            images[0], list(images[1:]), k, poses, "world_to_camera", working_resolution=(100, 128)
+        )
+    bad_pose = poses.copy()
+    bad_pose[2, :3, :3] *= 2
+    with pytest.raises(InputError, match=r"poses\[2\]: rotation is not orthonormal"):
+        engine.estimate(images[0], list(images[1:]), k, bad_pose, "world_to_camera")
+
+
+def test_models_that_break_the_contract_are_refused(tmp_path: Path, exported_models) -> None:
+    import onnx
+
+    with pytest.raises(ContractError, match="does not exist"):
+        DepthEngine(tmp_path / "missing.onnx")
+    (tmp_path / "junk.onnx").write_bytes(b"\x08\x07junk")
+    with pytest.raises(ContractError, match="not a readable ONNX model|lacks"):
+        DepthEngine(tmp_path / "junk.onnx")
+    graph = onnx.load(str(exported_models("scannet")))
+    del graph.metadata_props[:]
+    onnx.save(graph, str(tmp_path / "bare.onnx"))
+    with pytest.raises(ContractError, match="metadata lacks"):
+        DepthEngine(tmp_path / "bare.onnx")
+
+
+def test_the_engine_runs_without_torch(exported_models, frames: dict, tmp_path: Path) -> None:
+    np.savez(tmp_path / "frames.npz", **{k: v for k, v in frames.items()})
+    script = textwrap.dedent(
+        f"""
+        import importlib.abc, sys
+        class NoTorch(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path=None, target=None):
+                if name == "torch" or name.startswith("torch."):
+                    raise ImportError("torch is not installed here")
+        sys.meta_path.insert(0, NoTorch())
+        import numpy as np
+        from service.engine import DepthEngine
+        f = np.load({str(tmp_path / "frames.npz")!r})
+        engine = DepthEngine({str(exported_models("scannet"))!r})
+        images = f["images"]
+        r = engine.estimate(images[0], list(images[1:]), f["K"], f["poses"], "world_to_camera")
+        assert "torch" not in sys.modules
+        print("depth", r.depth.shape, float(np.median(r.depth)))
+        """
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        env=dict(os.environ),
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    assert "depth (480, 640)" in done.stdout

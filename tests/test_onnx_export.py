@@ -1,0 +1,136 @@
+"""The exported ONNX graph computes what the PyTorch network computes, at any N, H, W."""
+
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+from test_golden import TOLERANCE_X_NOISE
+
+from model_export import load_official_checkpoint
+from model_export.export import main as export_main
+from model_export.export import random_inputs, verify_onnx
+from mvs2d_contract.onnx_io import INPUTS, ContractError, ModelMetadata
+
+from fixtures import (
+    GOLDEN_FILES,
+    deterministic_official_state_dict,
+    golden,
+    golden_inputs,
+    sensitivity,
+)
+
+
+def session(path: Path) -> ort.InferenceSession:
+    return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+
+
+@pytest.mark.parametrize(
+    "name", ["golden_scannet.npz", "golden_scannet_1ref.npz", "golden_robust.npz", "golden_dtu.npz"]
+)
+def test_onnxruntime_matches_the_goldens(name: str, exported_models) -> None:
+    variant = GOLDEN_FILES[name]
+    g, noise = golden(name), sensitivity()[name]
+    feed = {k: v.numpy() for k, v in zip(INPUTS, golden_inputs(g), strict=True)}
+    s = session(exported_models(variant))
+    outputs = dict(zip([o.name for o in s.get_outputs()], s.run(None, feed), strict=True))
+    assert (
+        np.abs(outputs["depth"][0, 0] - g["depth"]).max()
+        <= TOLERANCE_X_NOISE * noise["noise64_full"]
+    )
+    if variant == "dtu":
+        log_uncertainty = np.log(outputs["uncertainty"][0, 0])
+        assert (
+            np.abs(log_uncertainty - g["log_conf"]).max()
+            <= TOLERANCE_X_NOISE * noise["noise64_logconf"]
+        )
+
+
+def test_one_file_serves_any_view_count_and_size(exported_models) -> None:
+    model = load_official_checkpoint(deterministic_official_state_dict("scannet"), "scannet")
+    s = session(exported_models("scannet"))
+    for references, height, width in [
+        (1, 96, 128),
+        (2, 96, 128),
+        (6, 96, 128),
+        (2, 160, 224),
+        (6, 160, 224),
+    ]:
+        inputs = random_inputs(references, height, width, seed=references + height)
+        depth, confidence = s.run(["depth", "confidence"], dict(zip(INPUTS, inputs, strict=True)))
+        with torch.inference_mode():
+            expected = model(*(torch.from_numpy(x) for x in inputs))
+        assert depth.shape == (1, 1, height, width)
+        np.testing.assert_allclose(depth, expected["depth"].numpy(), rtol=0, atol=2e-3)
+        np.testing.assert_allclose(confidence, expected["confidence"].numpy(), rtol=0, atol=1e-3)
+
+
+def test_graph_contract(exported_models) -> None:
+    graph = onnx.load(str(exported_models("dtu")))
+    assert graph.opset_import[0].version >= 17
+    assert [i.name for i in graph.graph.input] == list(INPUTS)
+    assert [o.name for o in graph.graph.output] == ["depth", "confidence", "uncertainty"]
+    dims = {
+        i.name: [d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim]
+        for i in graph.graph.input
+    }
+    assert dims["references"] == ["batch", "references", 3, "height", "width"]
+    grid_samples = [n for n in graph.graph.node if n.op_type == "GridSample"]
+    assert grid_samples and not [n for n in graph.graph.node if n.op_type == "Inverse"]
+    metadata = ModelMetadata.from_props({p.key: p.value for p in graph.metadata_props})
+    assert (
+        metadata.variant,
+        metadata.depth_unit,
+        metadata.num_hypotheses,
+        metadata.trained_views,
+    ) == ("dtu", "mm", 96, 5)
+    assert metadata.outputs == ("depth", "confidence", "uncertainty")
+
+
+def test_metadata_is_validated() -> None:
+    good = ModelMetadata(
+        "scannet",
+        ("layer2",),
+        0.3,
+        10.1,
+        "m",
+        32,
+        3,
+        (192, 256),
+        "synthetic",
+        "w",
+        ("depth", "confidence"),
+    ).to_props()
+    assert ModelMetadata.from_props(good).training_resolution == (192, 256)
+    with pytest.raises(ContractError, match=r"lacks \['variant'\]"):
+        ModelMetadata.from_props({k: v for k, v in good.items() if k != "variant"})
+    with pytest.raises(ContractError, match="format_version is '9'"):
+        ModelMetadata.from_props(dict(good, format_version="9"))
+    with pytest.raises(ContractError, match="depth_unit 'ft'"):
+        ModelMetadata.from_props(dict(good, depth_unit="ft"))
+
+
+def test_verification_catches_a_wrong_graph(tmp_path: Path, exported_models) -> None:
+    other = load_official_checkpoint(deterministic_official_state_dict("scannet"), "scannet")
+    with torch.no_grad():
+        other.refine.out.bias += 1.0  # the file no longer computes this model
+    with pytest.raises(RuntimeError, match="the export is wrong"):
+        verify_onnx(other, exported_models("scannet"))
+
+
+def test_export_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    checkpoint = tmp_path / "model.pth"
+    torch.save(deterministic_official_state_dict("scannet"), checkpoint)
+    out = tmp_path / "m.onnx"
+    code = export_main(
+        ["--official-checkpoint", str(checkpoint), "--variant", "scannet", "--out", str(out)]
+    )
+    assert code == 0 and out.is_file()
+    printed = capsys.readouterr().out
+    assert "verify N=5 64x160 depth" in printed and "verified against PyTorch" in printed
+    metadata = ModelMetadata.from_props(
+        {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+    )
+    assert metadata.weights == "original MVS2D release checkpoint model.pth"
