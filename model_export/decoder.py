@@ -132,11 +132,18 @@ class DepthRegressor(nn.Module):
 
     def forward(
         self, features: torch.Tensor, anchors: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """[B, 256, h, w] -> (depth [B, 1, h, w], probabilities [B, A, h, w])."""
-        probabilities = self.logits(F.relu(self.bn(self.conv(features)))).softmax(dim=1)
-        depth = (probabilities * anchors.reshape(1, -1, 1, 1)).sum(1, keepdim=True)
-        return depth, probabilities
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """[B, 256, h, w] -> (depth [B, 1, h, w], weights [B, A, h, w], total [B, 1, h, w]).
+
+        The softmax is left unnormalised (probabilities = weights / total) and normalised after
+        each reduction: the same numbers, without a channel-axis Softmax node, which
+        onnxruntime runs through two transposes (a third of the whole network's time).
+        """
+        logits = self.logits(F.relu(self.bn(self.conv(features))))
+        weights = (logits - logits.amax(1, keepdim=True)).exp()
+        total = weights.sum(1, keepdim=True)
+        depth = (weights * anchors.reshape(1, -1, 1, 1)).sum(1, keepdim=True) / total
+        return depth, weights, total
 
 
 class Refinement(nn.Module):

@@ -113,6 +113,7 @@ def export_onnx(model: MVS2D, out: Path, metadata: ModelMetadata) -> None:
         # this graph's dynamic shapes yet), and strided Slices are left unfolded.
         warnings.filterwarnings("ignore", message=".*legacy TorchScript-based ONNX export.*")
         warnings.filterwarnings("ignore", message="Constant folding - Only steps=1.*")
+        warnings.filterwarnings("ignore", message="The feature will be removed.*")
         traced = Path(folder) / "model.onnx"
         torch.onnx.export(
             _Exported(model).eval(),

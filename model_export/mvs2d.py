@@ -91,11 +91,11 @@ class MVS2D(nn.Module):
         skips = self._encode(source, references, intrinsics, ref_from_source)
         features = self.unet(self.decoder(skips))  # [B, 256 (+1), H/4, W/4]
         depth_features = features[:, :DEPTH_FEATURES]
-        coarse, probabilities = self.depth_regressor(depth_features, self.depth_anchors)
+        coarse, weights, total = self.depth_regressor(depth_features, self.depth_anchors)
         outputs = {
             "depth": self.refine(coarse, depth_features),
             "depth_coarse": coarse,
-            "confidence": upsample4(self._confidence(probabilities)),
+            "confidence": upsample4(self._confidence(weights, total)),
         }
         if self.config.confidence_head:
             log_uncertainty = upsample4(features[:, DEPTH_FEATURES:])
@@ -135,15 +135,16 @@ class MVS2D(nn.Module):
             skips[name] = x
         return skips
 
-    def _confidence(self, probabilities: torch.Tensor) -> torch.Tensor:
-        """Probability mass [B, 1, h, w] within ``confidence_window`` anchors of the expectation."""
-        index = torch.arange(
-            probabilities.shape[1], dtype=probabilities.dtype, device=probabilities.device
-        )
+    def _confidence(self, weights: torch.Tensor, total: torch.Tensor) -> torch.Tensor:
+        """Probability mass [B, 1, h, w] within ``confidence_window`` anchors of the expectation.
+
+        weights [B, A, h, w]: unnormalised anchor probabilities; total [B, 1, h, w]: their sum.
+        """
+        index = torch.arange(weights.shape[1], dtype=weights.dtype, device=weights.device)
         index = index.reshape(1, -1, 1, 1)
-        expected = (probabilities * index).sum(1, keepdim=True)
-        near = ((index - expected).abs() <= self.config.confidence_window).to(probabilities.dtype)
-        return (probabilities * near).sum(1, keepdim=True)
+        expected = (weights * index).sum(1, keepdim=True) / total
+        near = ((index - expected).abs() <= self.config.confidence_window).to(weights.dtype)
+        return (weights * near).sum(1, keepdim=True) / total
 
 
 def upsample4(x: torch.Tensor) -> torch.Tensor:

@@ -63,8 +63,9 @@ def test_confidence_is_high_for_a_peaked_distribution() -> None:
     peaked = torch.full((1, 512, 2, 2), -30.0)
     peaked[:, 100] = 10.0
     flat = torch.zeros(1, 512, 2, 2)
-    assert model._confidence(peaked.softmax(1)).min() > 0.99
-    assert model._confidence(flat.softmax(1)).max() < 33 / 512 + 1e-6
+    one = torch.ones(1, 1, 2, 2)
+    assert model._confidence(peaked.softmax(1), one).min() > 0.99
+    assert model._confidence(flat.softmax(1), one).max() < 33 / 512 + 1e-6
 
 
 def test_our_checkpoint_round_trip(tmp_path: Path) -> None:
