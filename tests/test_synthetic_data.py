@@ -5,8 +5,7 @@ import pytest
 import torch
 
 from model_export.data.render import cast_rays
-from model_export.data.scenes import clutter_scene, room_scene
-from model_export.data.synthetic import TEST_SEED_BASE, SyntheticDataset, render_sample
+from model_export.data.synthetic import TEST_SEED_BASE, SyntheticDataset, draw_scene, render_sample
 from model_export.epipolar import project_to_references, sample_references
 from mvs2d_contract import invert_rigid, ref_from_source
 
@@ -20,6 +19,13 @@ def test_same_seed_same_sample() -> None:
     assert not torch.equal(a["images"], c["images"])
 
 
+def test_a_scene_with_no_room_for_the_cameras_is_redrawn() -> None:
+    """Seed 290 draws a room where no camera group fits; it once hung the training run."""
+    sample = render_sample(290, size=SIZE)
+    assert sample["images"].shape == (3, 3, *SIZE)
+    assert torch.equal(render_sample(290, size=SIZE)["images"], sample["images"])
+
+
 def test_test_split_is_disjoint_from_training() -> None:
     test = SyntheticDataset("test", 5)
     assert min(test.seeds) == TEST_SEED_BASE
@@ -30,13 +36,10 @@ def test_test_split_is_disjoint_from_training() -> None:
 @pytest.mark.parametrize("seed", [3, 4, 11, 12])
 def test_depth_is_exact_across_views(seed: int) -> None:
     """Lift source pixels to 3-D with the rendered depth; a ray from each reference camera to the
-    point hits a surface exactly there, or (occluded) nearer, never beyond."""
+    point hits a surface exactly there or (occluded) nearer; beyond only for rays grazing a
+    silhouette, which float32 rounding can slip past."""
     sample = render_sample(seed, size=SIZE)
-    rng = np.random.default_rng(seed)
-    kind = int(rng.integers(2))
-    scene, _ = (room_scene if kind == 0 else clutter_scene)(
-        rng, torch.Generator().manual_seed(seed)
-    )
+    scene, _ = draw_scene(seed, size=SIZE)
     k = sample["intrinsics"][0].double()
     e = sample["world_to_camera"].double()
     depth = sample["depths"][0].double()

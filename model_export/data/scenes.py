@@ -18,6 +18,13 @@ from model_export.data.render import Scene, cast_rays
 from model_export.data.textures import photo_bank, procedural_texture
 
 MAX_RELATIVE_ROTATION_DEG = 15.0
+MAX_PLACEMENT_ATTEMPTS = 2000
+
+
+class PlacementError(RuntimeError):
+    """No camera group fits this scene (the caller draws another scene)."""
+
+
 BASELINE_RANGE_M = (0.05, 0.5)
 
 
@@ -236,7 +243,9 @@ def camera_group(
             [0, 0, 1],
         ]
     )
-    for _ in range(100):
+    for attempt in range(MAX_PLACEMENT_ATTEMPTS + 1):
+        if attempt == MAX_PLACEMENT_ATTEMPTS:
+            raise PlacementError("no free source position")
         if layout:
             room = layout[0]
             position = np.array(
@@ -255,6 +264,8 @@ def camera_group(
     attempts = 0
     while len(extrinsics) < views:
         attempts += 1  # near a wall, shrink the baselines until references fit in the room
+        if attempts > MAX_PLACEMENT_ATTEMPTS:
+            raise PlacementError("no free reference position")
         direction = rng.normal(size=3)
         low, high = BASELINE_RANGE_M
         baseline = rng.uniform(low, max(low, high * 0.99 ** (attempts // 10)))

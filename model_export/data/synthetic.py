@@ -8,8 +8,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from model_export.data.render import render_view
-from model_export.data.scenes import camera_group, clutter_scene, room_scene
+from model_export.data.render import Scene, render_view
+from model_export.data.scenes import (
+    CameraGroup,
+    PlacementError,
+    camera_group,
+    clutter_scene,
+    room_scene,
+)
 
 TEST_SEED_BASE = 1_000_000_000
 
@@ -36,6 +42,28 @@ def camera_effects(
     return (image + sigma * noise).clamp(0, 1)
 
 
+def draw_scene(
+    seed: int, views: int = 3, size: tuple[int, int] = (192, 256)
+) -> tuple[Scene, CameraGroup]:
+    """The scene and cameras that :func:`render_sample` renders for ``seed``."""
+    scene, cameras, _ = _draw(
+        np.random.default_rng(seed), torch.Generator().manual_seed(seed), views, size
+    )
+    return scene, cameras
+
+
+def _draw(
+    rng: np.random.Generator, generator: torch.Generator, views: int, size: tuple[int, int]
+) -> tuple[Scene, CameraGroup, int]:
+    kind = int(rng.integers(2))
+    while True:  # deterministic: a scene with no room for the cameras is redrawn from the same rng
+        scene, layout = (room_scene if kind == 0 else clutter_scene)(rng, generator)
+        try:
+            return scene, camera_group(rng, scene, layout, views, size), kind
+        except PlacementError:
+            continue
+
+
 def render_sample(
     seed: int,
     views: int = 3,
@@ -53,9 +81,7 @@ def render_sample(
     """
     rng = np.random.default_rng(seed)
     generator = torch.Generator().manual_seed(seed)
-    kind = int(rng.integers(2))
-    scene, layout = (room_scene if kind == 0 else clutter_scene)(rng, generator)
-    cameras = camera_group(rng, scene, layout, views, size)
+    scene, cameras, kind = _draw(rng, generator, views, size)
     scene = scene.to(device)
     images, depths = [], []
     for k, extrinsics in zip(cameras.intrinsics, cameras.world_to_camera, strict=True):
