@@ -1,0 +1,46 @@
+"""mvs2d-eval: readers, the plane-sweep baseline and the table."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from model_export.checkpoint import save_checkpoint
+from model_export.evaluation import main as eval_main
+from model_export.evaluation import scannet_folder
+from model_export.official import load_official_checkpoint
+
+from fixtures import SCANNET, deterministic_official_state_dict
+
+
+def test_scannet_reader() -> None:
+    (sample,) = scannet_folder(SCANNET, 2, [3, 4])
+    assert (
+        sample.images.shape == (3, 3, 480, 640)
+        and sample.images.min() >= 0
+        and sample.images.max() <= 1
+    )
+    assert sample.depth.shape == (480, 640) and 0.3 < np.median(sample.depth[sample.depth > 0]) < 4
+    # the files store world-to-camera matrices: the reader keeps them
+    np.testing.assert_allclose(
+        sample.world_to_camera[0].numpy(), np.loadtxt(SCANNET / "pose" / "000002.txt")
+    )
+
+
+def test_eval_table_and_json(tmp_path: Path, capsys) -> None:
+    model = load_official_checkpoint(deterministic_official_state_dict("scannet"), "scannet")
+    save_checkpoint(model, tmp_path / "m.safetensors")
+    out = tmp_path / "results.json"
+    args = ["--checkpoint", f"deterministic={tmp_path / 'm.safetensors'}", "--plane-sweep"]
+    args += ["--scannet", str(SCANNET), "--size", "96", "128", "--json", str(out)]
+    assert eval_main(args) == 0
+    table = capsys.readouterr().out
+    assert "| deterministic | scannet_scene0708_00 |" in table and "| plane-sweep NCC |" in table
+    rows = json.loads(out.read_text())
+    assert [r["method"] for r in rows] == ["deterministic", "plane-sweep NCC"]
+    # the plane sweep finds real structure: far better than its worst case, and better than
+    # random weights (which know nothing about depth)
+    sweep, random_net = rows[1], rows[0]
+    assert sweep["abs_rel"] < 0.8 and sweep["delta_1.25"] > 0.35
+    assert sweep["delta_1.25"] > random_net["delta_1.25"]
+    assert all(np.isfinite(r["rmse"]) for r in rows)
