@@ -13,8 +13,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import onnx
 import onnxruntime as ort
+from onnxruntime.capi.onnxruntime_pybind11_state import (
+    Fail,
+    InvalidGraph,
+    InvalidProtobuf,
+    RuntimeException,
+)
 
 from mvs2d_contract import (
     InputError,
@@ -103,13 +108,13 @@ class DepthEngine:
         if not self.path.is_file():
             raise ContractError(f"model file {self.path} does not exist")
         try:
-            model = onnx.load(str(self.path), load_external_data=False)
-        except Exception as err:  # protobuf raises several types for corrupt files
+            self.session = self._session()
+        except (Fail, InvalidGraph, InvalidProtobuf, RuntimeException) as err:
             raise ContractError(
-                f"model file {self.path} is not a readable ONNX model: {err}"
+                f"model file {self.path} is not a loadable ONNX model: {err}"
             ) from err
-        self.metadata = ModelMetadata.from_props({p.key: p.value for p in model.metadata_props})
-        self.session = self._session()
+        props = dict(self.session.get_modelmeta().custom_metadata_map)
+        self.metadata = ModelMetadata.from_props(props)
         ranks = {i.name: len(i.shape) for i in self.session.get_inputs()}
         self.output_names = [o.name for o in self.session.get_outputs()]
         check_signature(ranks, self.output_names, self.metadata)

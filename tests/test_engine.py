@@ -122,7 +122,7 @@ def test_models_that_break_the_contract_are_refused(tmp_path: Path, exported_mod
     with pytest.raises(ContractError, match="does not exist"):
         DepthEngine(tmp_path / "missing.onnx")
     (tmp_path / "junk.onnx").write_bytes(b"\x08\x07junk")
-    with pytest.raises(ContractError, match="not a readable ONNX model|lacks"):
+    with pytest.raises(ContractError, match="not a loadable ONNX model"):
         DepthEngine(tmp_path / "junk.onnx")
     graph = onnx.load(str(exported_models("scannet")))
     del graph.metadata_props[:]

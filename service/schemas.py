@@ -1,0 +1,111 @@
+"""Request and response models: their field descriptions are the reference manual at ``/docs``."""
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Matrix3 = list[list[float]]
+Matrix4 = list[list[float]]
+OutputFormat = Literal["npz", "json", "png"]
+
+
+class DepthOptions(BaseModel):
+    """The cameras and options of a depth request (the ``metadata`` part of a multipart request,
+    or the top-level fields of a JSON one). Unknown fields are refused, not ignored."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    intrinsics: Matrix3 | list[Matrix3] = Field(
+        description="One 3x3 pinhole matrix for all views, or one per view (source first), in "
+        "pixels of each image as sent; origin at the centre of the top-left pixel."
+    )
+    poses: list[Matrix4] = Field(description="One 4x4 rigid transform per view, source first.")
+    pose_convention: Literal["world_to_camera", "camera_to_world"] = Field(
+        description="Which transform the poses are: extrinsics (COLMAP) or camera-to-world "
+        "(ScanNet, TUM, most SLAM). Required: nothing guesses it."
+    )
+    axes: Literal["opencv", "opengl"] = Field(
+        "opencv",
+        description="Camera axes: opencv (x right, y down, z forward) or opengl (y up, z back).",
+    )
+    unit_scale: float = Field(
+        1.0,
+        gt=0,
+        description="Metres per unit of the poses' translations; depth comes back in that unit.",
+    )
+    working_resolution: tuple[int, int] | None = Field(
+        None,
+        description="[height, width] the network runs at (multiples of 32); default: the model's.",
+    )
+    format: OutputFormat | None = Field(
+        None, description="Answer format (also as ?format= or via Accept): npz, json or png."
+    )
+    png_output: Literal["depth", "confidence"] = Field(
+        "depth",
+        description="With format=png: depth (16-bit, millimetres, 0 = no depth) or confidence "
+        "(16-bit, 0..65535 for 0..1).",
+    )
+
+
+class DepthJSONRequest(DepthOptions):
+    """A depth request as JSON: images base64-encoded (JPEG or PNG, 8- or 16-bit)."""
+
+    source: str = Field(description="The source image (whose depth is estimated), base64.")
+    references: list[str] = Field(description="The reference images, base64.")
+
+
+class EncodedArray(BaseModel):
+    data: str = Field(description="base64 of the raw little-endian values, C order")
+    shape: list[int]
+    dtype: Literal["float32"] = "float32"
+
+
+class ModelIdentity(BaseModel):
+    id: str = Field(description="variant and the first 12 hex digits of the model file's SHA-256")
+    variant: str
+    weights: str
+    training_data: str
+
+
+class DepthJSONResponse(BaseModel):
+    depth: EncodedArray = Field(description="z-depth per source pixel, in `units.depth`")
+    confidence: EncodedArray = Field(description="in [0, 1], from the network's depth distribution")
+    uncertainty: EncodedArray | None = Field(
+        None,
+        description="Laplacian scale of the depth error, in `units.depth` (models with the head)",
+    )
+    units: dict[str, str]
+    model: ModelIdentity
+    working_resolution: list[int]
+    timings_ms: dict[str, float] = Field(description="decode, queue, inference and encode")
+    warnings: list[str] = Field(
+        description="anything the service changed or ignored in the request"
+    )
+    request_id: str
+
+
+class Problem(BaseModel):
+    """RFC 9457 problem details."""
+
+    type: str = "about:blank"
+    title: str
+    status: int
+    detail: str
+    field: str | None = None
+    view: int | None = None
+    request_id: str | None = None
+
+
+class ModelInfo(BaseModel):
+    id: str
+    variant: str
+    attention_layers: list[str]
+    depth_range: list[float]
+    depth_unit: str
+    num_hypotheses: int
+    trained_views: int
+    training_resolution: list[int]
+    training_data: str
+    weights: str
+    outputs: dict[str, str]
+    execution_provider: str

@@ -1,0 +1,421 @@
+"""The HTTP service against a real uvicorn on 127.0.0.1."""
+
+import base64
+import io
+import json
+import signal
+import struct
+import threading
+import time
+import zlib
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+from live_server import running_server
+
+from service.engine import DepthEngine, EngineOptions
+
+from fixtures import SCANNET, scannet_frames
+
+FRAMES = (2, 3, 4)
+
+
+def jpeg_bytes() -> list[bytes]:
+    return [(SCANNET / "rgb" / f"{i:06d}.jpg").read_bytes() for i in FRAMES]
+
+
+def metadata(**overrides) -> dict:
+    f = scannet_frames()
+    base = {
+        "intrinsics": f["K"].tolist(),
+        "poses": f["poses"].tolist(),
+        "pose_convention": "world_to_camera",
+    }
+    base.update(overrides)
+    return base
+
+
+def multipart(images: list[bytes], meta: dict | str):
+    files = [("source", ("source.jpg", images[0], "image/jpeg"))]
+    files += [
+        ("references", (f"r{i}.jpg", data, "image/jpeg")) for i, data in enumerate(images[1:])
+    ]
+    text = meta if isinstance(meta, str) else json.dumps(meta)
+    return {"files": files, "data": {"metadata": text}}
+
+
+@pytest.fixture(scope="module")
+def server(exported_models):
+    with running_server(exported_models("scannet"), queue_size=8, max_batch=4) as (url, process):
+        yield url, process
+
+
+@pytest.fixture(scope="module")
+def in_process(exported_models):
+    engine = DepthEngine(exported_models("scannet"), EngineOptions(intra_op_threads=2))
+    images = [
+        cv2.cvtColor(cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        for b in jpeg_bytes()
+    ]
+    f = scannet_frames()
+    return engine.estimate(
+        images[0], images[1:], f["K"], f["poses"], "world_to_camera", working_resolution=(96, 128)
+    )
+
+
+def test_depth_equals_the_engine_in_every_format(server, in_process) -> None:
+    url, _ = server
+    meta = metadata(working_resolution=[96, 128])
+    as_json = httpx.post(f"{url}/depth", **multipart(jpeg_bytes(), meta), timeout=60)
+    assert as_json.status_code == 200, as_json.text
+    body = as_json.json()
+    depth = np.frombuffer(base64.b64decode(body["depth"]["data"]), "<f4").reshape(
+        body["depth"]["shape"]
+    )
+    assert depth.shape == (480, 640)
+    np.testing.assert_allclose(depth, in_process.depth, atol=1e-5)
+    assert body["units"]["depth"] == "m" and body["model"]["variant"] == "scannet"
+    assert set(body["timings_ms"]) >= {"decode", "queue", "inference", "encode"}
+    assert as_json.headers["x-request-id"] == body["request_id"]
+
+    as_npz = httpx.post(f"{url}/depth?format=npz", **multipart(jpeg_bytes(), meta), timeout=60)
+    assert as_npz.headers["content-type"] == "application/x-npz"
+    arrays = np.load(io.BytesIO(as_npz.content))
+    np.testing.assert_allclose(arrays["depth"], in_process.depth, atol=1e-5)
+    np.testing.assert_allclose(arrays["confidence"], in_process.confidence, atol=1e-5)
+    assert "inference;dur=" in as_npz.headers["server-timing"]
+
+    as_png = httpx.post(
+        f"{url}/depth", **multipart(jpeg_bytes(), dict(meta, format="png")), timeout=60
+    )
+    assert as_png.headers["content-type"] == "image/png"
+    millimetres = cv2.imdecode(np.frombuffer(as_png.content, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert millimetres.dtype == np.uint16 and millimetres.shape == (480, 640)
+    valid = (in_process.depth > 0) & (in_process.depth < 65.535)
+    assert int(as_png.headers["x-depth-invalid-pixels"]) == int((~valid).sum())
+    np.testing.assert_allclose(millimetres[valid], np.round(in_process.depth[valid] * 1000), atol=1)
+    assert (millimetres[~valid] == 0).all()
+
+
+def test_json_requests_with_base64_images(server, in_process) -> None:
+    url, _ = server
+    images = [base64.b64encode(b).decode() for b in jpeg_bytes()]
+    payload = dict(metadata(working_resolution=[96, 128]), source=images[0], references=images[1:])
+    response = httpx.post(
+        f"{url}/depth", json=payload, headers={"accept": "application/x-npz"}, timeout=60
+    )
+    assert response.status_code == 200
+    np.testing.assert_allclose(
+        np.load(io.BytesIO(response.content))["depth"], in_process.depth, atol=1e-5
+    )
+
+
+def test_model_health_and_metrics(server) -> None:
+    url, _ = server
+    assert httpx.get(f"{url}/healthz").json() == {"status": "alive"}
+    info = httpx.get(f"{url}/v1/model").json()
+    assert (
+        info["variant"] == "scannet"
+        and info["depth_range"] == [0.3, 10.1]
+        and info["trained_views"] == 3
+    )
+    assert info["execution_provider"] == "CPUExecutionProvider"
+    text = httpx.get(f"{url}/metrics").text
+    for name in (
+        "mvs2d_requests_total",
+        "mvs2d_stage_seconds_bucket",
+        "mvs2d_batch_size_bucket",
+        "mvs2d_queue_depth",
+    ):
+        assert name in text
+    assert 'stage="inference"' in text
+    assert "/openapi.json" in httpx.get(f"{url}/docs").text
+
+
+def png_header_only(width: int, height: int) -> bytes:
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    chunk = (
+        struct.pack(">I", len(ihdr))
+        + b"IHDR"
+        + ihdr
+        + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    )
+    return b"\x89PNG\r\n\x1a\n" + chunk
+
+
+def bad_requests() -> list[tuple[str, dict, int, str]]:
+    """(name, httpx.post kwargs, status, text the detail must contain)."""
+    good = jpeg_bytes()
+    tiny = cv2.imencode(".png", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
+    meta = metadata()
+    f = scannet_frames()
+    singular = f["poses"].copy()
+    singular[1, :3, :3] = 0
+    non_rigid = f["poses"].copy()
+    non_rigid[2, 0, 1] += 0.5
+    reflection = f["poses"].copy()
+    reflection[0, :3, 0] *= -1
+    bad_row = f["poses"].copy()
+    bad_row[1, 3] = [0, 0, 1, 1]
+    negative_focal = f["K"].copy()
+    negative_focal[0, 0] = -500
+    zero_focal = f["K"].copy()
+    zero_focal[1, 1] = 0
+    cases = [
+        (
+            "corrupt jpeg",
+            multipart([b"\xff\xd8\xff\xe0garbage\xff\xd9", *good[1:]], meta),
+            400,
+            "source",
+        ),
+        (
+            "truncated jpeg",
+            multipart([good[0][: len(good[0]) // 2], *good[1:]], meta),
+            400,
+            "truncated JPEG",
+        ),
+        (
+            "truncated reference",
+            multipart([good[0], good[1], good[2][:300]], meta),
+            400,
+            "references[1]",
+        ),
+        (
+            "bomb png header",
+            multipart([png_header_only(30000, 30000), *good[1:]], meta),
+            413,
+            "900000000 pixels",
+        ),
+        ("gif", multipart([b"GIF89a" + b"\x00" * 20, *good[1:]], meta), 415, "not a JPEG or PNG"),
+        ("empty source", multipart([b"", *good[1:]], meta), 400, "empty image"),
+        (
+            "zero references",
+            multipart(good[:1], metadata(poses=f["poses"][:1].tolist())),
+            422,
+            "at least one reference",
+        ),
+        (
+            "50 references",
+            multipart([good[0]] + [tiny] * 50, metadata(poses=[f["poses"][0].tolist()] * 51)),
+            422,
+            "50 given; at most 16",
+        ),
+        (
+            "views mismatch",
+            multipart(good, metadata(poses=f["poses"][:2].tolist())),
+            422,
+            "one 4x4 pose per view",
+        ),
+        (
+            "intrinsics count",
+            multipart(good, metadata(intrinsics=[f["K"].tolist()] * 2)),
+            422,
+            "2 matrices for 3 views",
+        ),
+        (
+            "nan pose",
+            multipart(good, json.dumps(metadata()).replace("1.0]]", "NaN]]", 1)),
+            422,
+            "NaN",
+        ),
+        ("singular pose", multipart(good, metadata(poses=singular.tolist())), 422, "poses[1]"),
+        (
+            "non-rigid pose",
+            multipart(good, metadata(poses=non_rigid.tolist())),
+            422,
+            "poses[2]: rotation is not orthonormal",
+        ),
+        ("reflection", multipart(good, metadata(poses=reflection.tolist())), 422, "determinant"),
+        ("bad last row", multipart(good, metadata(poses=bad_row.tolist())), 422, "last row"),
+        (
+            "negative focal",
+            multipart(good, metadata(intrinsics=negative_focal.tolist())),
+            422,
+            "focal lengths must be > 0",
+        ),
+        ("zero focal", multipart(good, metadata(intrinsics=zero_focal.tolist())), 422, "fy=0"),
+        (
+            "missing convention",
+            multipart(good, {k: v for k, v in meta.items() if k != "pose_convention"}),
+            422,
+            "pose_convention",
+        ),
+        (
+            "bad convention",
+            multipart(good, metadata(pose_convention="extrinsic")),
+            422,
+            "pose_convention",
+        ),
+        ("bad axes", multipart(good, metadata(axes="unity")), 422, "axes"),
+        ("zero unit scale", multipart(good, metadata(unit_scale=0)), 422, "unit_scale"),
+        (
+            "unknown field",
+            multipart(good, metadata(pose_conventon="world_to_camera")),
+            422,
+            "pose_conventon",
+        ),
+        (
+            "odd working resolution",
+            multipart(good, metadata(working_resolution=[100, 128])),
+            422,
+            "multiple of 32",
+        ),
+        (
+            "huge working resolution",
+            multipart(good, metadata(working_resolution=[4096, 4096])),
+            422,
+            "working_resolution",
+        ),
+        ("poses not matrices", multipart(good, metadata(poses=[[1, 2, 3]])), 422, "poses"),
+        (
+            "ragged intrinsics",
+            multipart(good, metadata(intrinsics=[[1, 0, 0], [0, 1]])),
+            422,
+            "intrinsics",
+        ),
+        ("junk metadata", multipart(good, "{not json"), 400, "metadata"),
+        ("metadata missing", {"files": multipart(good, meta)["files"]}, 422, "metadata"),
+        (
+            "source missing",
+            {"files": multipart(good, meta)["files"][1:], "data": {"metadata": json.dumps(meta)}},
+            422,
+            "source",
+        ),
+        (
+            "unknown part",
+            {
+                "files": multipart(good, meta)["files"] + [("extra", ("x", b"1", "text/plain"))],
+                "data": {"metadata": json.dumps(meta)},
+            },
+            422,
+            "unknown parts",
+        ),
+        (
+            "junk json body",
+            {"content": b"{junk", "headers": {"content-type": "application/json"}},
+            400,
+            "body",
+        ),
+        (
+            "bad base64",
+            {"json": dict(meta, source="@@@", references=["AAAA"])},
+            400,
+            "source: not valid base64",
+        ),
+        (
+            "json missing references",
+            {"json": dict(meta, source=base64.b64encode(good[0]).decode())},
+            422,
+            "references",
+        ),
+        (
+            "text/plain",
+            {"content": b"hello", "headers": {"content-type": "text/plain"}},
+            415,
+            "Content-Type text/plain",
+        ),
+        ("no content type", {"content": b"hello"}, 415, "Content-Type"),
+        ("bad format", {**multipart(good, meta), "params": {"format": "tiff"}}, 422, "format"),
+        (
+            "oversized body",
+            {"content": b"x" * (3 * 1024 * 1024), "headers": {"content-type": "application/json"}},
+            413,
+            "at most",
+        ),
+    ]
+    return cases
+
+
+def test_bad_requests_get_clear_4xx_and_the_server_stays_up(exported_models) -> None:
+    with running_server(
+        exported_models("scannet"), max_body_bytes=2 * 1024 * 1024, max_references=16
+    ) as (url, _):
+        cases = bad_requests()
+        assert len(cases) >= 30
+        for name, kwargs, status, text in cases:
+            response = httpx.post(f"{url}/depth", timeout=60, **kwargs)
+            assert response.status_code == status, (name, response.status_code, response.text)
+            assert response.headers["content-type"].startswith("application/problem+json"), name
+            problem = response.json()
+            assert text in problem["detail"], (name, problem)
+            assert problem["status"] == status and "Traceback" not in response.text
+        ok = httpx.post(
+            f"{url}/depth",
+            **multipart(jpeg_bytes(), metadata(working_resolution=[96, 128])),
+            timeout=60,
+        )
+        assert ok.status_code == 200
+
+
+def test_bounded_load_with_eight_clients(exported_models) -> None:
+    with running_server(exported_models("scannet"), queue_size=4, max_batch=4) as (url, _):
+        request = multipart(jpeg_bytes(), metadata(working_resolution=[96, 128]))
+        statuses: list[int] = []
+        lock = threading.Lock()
+
+        def client(count: int) -> None:
+            with httpx.Client(timeout=120) as session:
+                for _ in range(count):
+                    response = session.post(f"{url}/depth?format=npz", **request)
+                    with lock:
+                        statuses.append(response.status_code)
+                    if response.status_code == 503:
+                        assert response.headers["retry-after"]
+                        time.sleep(float(response.headers["retry-after"]) / 10)
+
+        threads = [threading.Thread(target=client, args=(25,)) for _ in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert len(statuses) == 200
+        assert set(statuses) <= {200, 503}
+        assert statuses.count(200) >= 100
+        text = httpx.get(f"{url}/metrics").text
+        batches = [line for line in text.splitlines() if line.startswith("mvs2d_batch_size_count")]
+        assert batches and float(batches[0].split()[-1]) < statuses.count(
+            200
+        )  # some requests were batched
+
+
+def test_sigterm_lets_the_request_in_flight_finish(exported_models) -> None:
+    with running_server(exported_models("scannet")) as (url, process):
+        result = {}
+
+        def slow_request() -> None:
+            meta = metadata(working_resolution=[480, 640])
+            result["response"] = httpx.post(
+                f"{url}/depth?format=npz", **multipart(jpeg_bytes(), meta), timeout=120
+            )
+
+        thread = threading.Thread(target=slow_request)
+        thread.start()
+        time.sleep(0.8)  # the request is in flight (480x640 takes seconds here)
+        process.send_signal(signal.SIGTERM)
+        thread.join(timeout=120)
+        assert result["response"].status_code == 200
+        # uvicorn drains, then re-raises the signal: the exit status says "ended by SIGTERM"
+        assert process.wait(timeout=60) in (0, -signal.SIGTERM)
+        assert '"status": 200' in process.log_path.read_text()
+
+
+@pytest.mark.parametrize("content", [None, b"not an onnx file"])
+def test_a_missing_or_corrupt_model_stops_startup(tmp_path: Path, content: bytes | None) -> None:
+    import subprocess
+    import sys
+
+    path = tmp_path / "model.onnx"
+    if content is not None:
+        path.write_bytes(content)
+    done = subprocess.run(
+        [sys.executable, "-m", "service", "--model", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=Path(__file__).resolve().parents[1],
+    )
+    assert done.returncode == 2
+    assert f"cannot load model {path}" in done.stderr
