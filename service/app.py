@@ -482,9 +482,10 @@ DEPTH_OPENAPI = {
                     "properties": {
                         "source": _IMAGE,
                         "references": {"type": "array", "items": _IMAGE},
-                        "metadata": {"type": "string", "description": "JSON of DepthOptions"},
+                        "metadata": DepthOptions.model_json_schema(),
                     },
-                }
+                },
+                "encoding": {"metadata": {"contentType": "application/json"}},
             },
             "application/json": {
                 "schema": DepthJSONRequest.model_json_schema(
@@ -497,11 +498,8 @@ DEPTH_OPENAPI = {
 _PROBLEM = {"model": Problem, "content": {PROBLEM_MEDIA_TYPE: {}}}
 DEPTH_RESPONSES = {
     200: {
-        "content": {
-            "application/json": {"schema": {"$ref": "#/components/schemas/DepthJSONResponse"}},
-            NPZ_MEDIA_TYPE: {},
-            "image/png": {},
-        },
+        "model": DepthJSONResponse,
+        "content": {NPZ_MEDIA_TYPE: {}, "image/png": {}},
         "description": "depth and confidence at the source image's size",
     },
     400: _PROBLEM,
