@@ -18,7 +18,7 @@ class Settings(BaseSettings):
     model: Path = Field(BUNDLED_MODEL, description="ONNX model file (default: the bundled one)")
     threads: int = Field(0, ge=0, description="onnxruntime intra-op threads; 0 = one per core")
     queue_size: int = Field(8, ge=1, description="requests waiting for inference before 503")
-    max_batch: int = Field(4, ge=1, description="requests of one shape run in one session call")
+    max_batch: int = Field(1, ge=1, description="requests of one shape per session call (CPU: 1)")
     max_wait_ms: float = Field(5.0, ge=0, description="how long a batch waits to fill")
     request_timeout_s: float = Field(60.0, gt=0, description="a request waiting longer gets 503")
     max_body_bytes: int = Field(64 * 1024 * 1024, gt=0)
