@@ -1,0 +1,188 @@
+"""The SDK against a real server: results, typed errors, retries, connection failures."""
+
+import asyncio
+import os
+import threading
+
+import numpy as np
+import pytest
+
+from mvs2d_client import (
+    AsyncClient,
+    BadRequestError,
+    Client,
+    InvalidInputError,
+    PayloadTooLargeError,
+    ServiceConnectionError,
+    UnsupportedMediaTypeError,
+)
+from mvs2d_client.png import encode_png
+
+WORKING = (96, 128)
+
+
+def test_result_equals_the_engine_in_process(server, scannet) -> None:
+    expected_path = os.environ.get("MVS2D_EXPECTED_DEPTH")
+    if not expected_path:
+        pytest.fail(
+            "set MVS2D_EXPECTED_DEPTH (tests/test_client_package.py writes the engine's result)"
+        )
+    expected = np.load(expected_path)
+    with Client(server.url) as client:
+        result = client.depth(
+            scannet["images"][0],
+            scannet["images"][1:],
+            scannet["K"],
+            scannet["poses"],
+            "world_to_camera",
+            working_resolution=WORKING,
+        )
+        assert client.ready() and client.model()["variant"] == "scannet"
+    assert result.depth.shape == (480, 640) and result.depth.dtype == np.float32
+    np.testing.assert_allclose(result.depth, expected["depth"], atol=1e-5)
+    np.testing.assert_allclose(result.confidence, expected["confidence"], atol=1e-5)
+    assert result.uncertainty is None and result.depth_unit == "m"
+    assert result.model_id.startswith("scannet-") and result.working_resolution == WORKING
+    assert "inference" in result.timings_ms and result.request_id
+
+
+def test_the_async_client_gives_the_same(server, scannet) -> None:
+    async def run():
+        async with AsyncClient(server.url) as client:
+            return await client.depth(
+                scannet["images"][0],
+                scannet["images"][1:],
+                scannet["K"],
+                scannet["poses"],
+                "world_to_camera",
+                working_resolution=WORKING,
+            )
+
+    with Client(server.url) as client:
+        sync = client.depth(
+            scannet["images"][0],
+            scannet["images"][1:],
+            scannet["K"],
+            scannet["poses"],
+            "world_to_camera",
+            working_resolution=WORKING,
+        )
+    np.testing.assert_array_equal(asyncio.run(run()).depth, sync.depth)
+
+
+def test_arrays_and_bytes_are_accepted(server, scannet) -> None:
+    source = np.zeros((96, 128, 3), np.uint8)
+    source[::8] = 255
+    k = scannet["K"] * [[0.2], [0.2], [1]]
+    with Client(server.url) as client:
+        result = client.depth(
+            source,
+            [scannet["images"][1].read_bytes()],
+            np.stack([k, scannet["K"]]),
+            scannet["poses"][:2],
+            "world_to_camera",
+        )
+    assert result.depth.shape == (96, 128)
+
+
+@pytest.mark.parametrize(
+    ("source", "error", "message"),
+    [
+        (b"\xff\xd8\xff\xe0junk\xff\xd9", BadRequestError, "source"),
+        (encode_png(np.zeros((4, 4), np.uint8))[:40], BadRequestError, "truncated PNG"),
+        (b"GIF89a" + bytes(20), UnsupportedMediaTypeError, "not a JPEG or PNG"),
+    ],
+)
+def test_server_errors_become_typed_exceptions(server, scannet, source, error, message) -> None:
+    with Client(server.url, retries=0) as client, pytest.raises(error) as caught:
+        client.depth(
+            source, scannet["images"][1:], scannet["K"], scannet["poses"], "world_to_camera"
+        )
+    assert message in caught.value.detail and caught.value.request_id
+
+
+def test_too_large_and_invalid(server, scannet) -> None:
+    import struct
+    import zlib
+
+    header = struct.pack(">IIBBBBB", 30000, 30000, 8, 2, 0, 0, 0)
+    bomb = (
+        b"\x89PNG\r\n\x1a\n"
+        + struct.pack(">I", 13)
+        + b"IHDR"
+        + header
+        + struct.pack(">I", zlib.crc32(b"IHDR" + header))
+    )
+    bad = scannet["poses"].copy()
+    bad[1, 0, 0] = 3.0
+    with Client(server.url, retries=0) as client:
+        with pytest.raises(PayloadTooLargeError, match="pixels"):
+            client.depth(
+                bomb, scannet["images"][1:], scannet["K"], scannet["poses"], "world_to_camera"
+            )
+        with pytest.raises(InvalidInputError) as caught:
+            client.depth(
+                scannet["images"][0], scannet["images"][1:], scannet["K"], bad, "world_to_camera"
+            )
+    assert (
+        caught.value.field == "poses"
+        and caught.value.view == 1
+        and "orthonormal" in caught.value.detail
+    )
+
+
+def test_a_503_with_retry_after_is_retried_then_succeeds(server, scannet) -> None:
+    """queue_size = 1: with one request in inference and one queued, a third gets 503."""
+    import httpx
+
+    def busy() -> None:
+        with Client(server.url, retries=0) as c:
+            c.depth(
+                scannet["images"][0],
+                scannet["images"][1:],
+                scannet["K"],
+                scannet["poses"],
+                "world_to_camera",
+                working_resolution=(480, 640),
+            )
+
+    before = _count_503(httpx.get(f"{server.url}/metrics").text)
+    threads = [threading.Thread(target=busy) for _ in range(2)]
+    for t in threads:
+        t.start()
+        threading.Event().wait(0.3)
+    with Client(server.url, retries=10) as client:
+        result = client.depth(
+            scannet["images"][0],
+            scannet["images"][1:],
+            scannet["K"],
+            scannet["poses"],
+            "world_to_camera",
+            working_resolution=WORKING,
+        )
+    for t in threads:
+        t.join()
+    assert result.depth.shape == (480, 640)
+    assert _count_503(httpx.get(f"{server.url}/metrics").text) > before
+
+
+def _count_503(metrics: str) -> float:
+    total = 0.0
+    for line in metrics.splitlines():
+        if (
+            line.startswith("mvs2d_requests_total")
+            and 'route="/depth"' in line
+            and 'status="503"' in line
+        ):
+            total += float(line.split()[-1])
+    return total
+
+
+def test_a_dead_server_gives_a_clear_connection_error(scannet) -> None:
+    with (
+        Client("http://127.0.0.1:9", retries=1, timeout=2) as client,
+        pytest.raises(ServiceConnectionError) as caught,
+    ):
+        client.model()
+    assert "cannot reach http://127.0.0.1:9" in str(caught.value)
+    assert not Client("http://127.0.0.1:9").ready()

@@ -1,0 +1,71 @@
+"""``mvs2d-client scan`` over a generated ScanNet-style folder: outputs, resume, --eval."""
+
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+from conftest import SCANNET
+from PIL import Image
+
+from mvs2d_client.cli import main
+from mvs2d_client.metrics import depth_metrics
+
+
+def make_folder(root: Path) -> Path:
+    """Three ScanNet frames at 160x120 (world-to-camera poses), GT depth for all three."""
+    for sub in ("rgb", "pose", "depth"):
+        (root / sub).mkdir(parents=True)
+    for i in (2, 3, 4):
+        with Image.open(SCANNET / "rgb" / f"{i:06d}.jpg") as image:
+            image.resize((160, 120), Image.Resampling.BOX).save(
+                root / "rgb" / f"{i:06d}.jpg", quality=95
+            )
+        shutil.copy(SCANNET / "pose" / f"{i:06d}.txt", root / "pose" / f"{i:06d}.txt")
+        with Image.open(SCANNET / "depth" / "000002.png") as depth:
+            depth.resize((160, 120), Image.Resampling.NEAREST).save(root / "depth" / f"{i:06d}.png")
+    k = np.loadtxt(SCANNET / "intrinsics.txt") * [[0.25], [0.25], [1]]
+    np.savetxt(root / "intrinsics.txt", k)
+    return root
+
+
+def test_scan_writes_resumes_and_evaluates(server, tmp_path: Path, capsys) -> None:
+    folder = make_folder(tmp_path / "scene")
+    out = tmp_path / "out"
+    args = [
+        "--server",
+        server.url,
+        "scan",
+        str(folder),
+        "--out",
+        str(out),
+        "--pose-convention",
+        "world_to_camera",
+    ]
+    assert main(args) == 0
+    first = capsys.readouterr().out
+    assert "3 frames written, 0 already done, 0 failed" in first
+    for stem in ("000002", "000003", "000004"):
+        for suffix in ("_depth.png", "_depth.npy", "_confidence.npy", "_preview.png", ".ply"):
+            assert (out / f"{stem}{suffix}").is_file(), stem + suffix
+    kept = (out / "000002_depth.npy").stat().st_mtime_ns
+    (out / "000004_depth.png").unlink()  # as if interrupted before this frame was finished
+    assert main([*args, "--eval"]) == 0
+    second = capsys.readouterr().out
+    assert "1 frames written, 2 already done, 0 failed" in second
+    assert (out / "000002_depth.npy").stat().st_mtime_ns == kept
+    # --eval covers the frame it computed; check its numbers against numpy directly
+    predicted = np.load(out / "000004_depth.npy")
+    with Image.open(folder / "depth" / "000004.png") as image:
+        gt = np.asarray(image, dtype=np.float64) / 1000
+    expected = depth_metrics(predicted, gt, 0.3, 10.0)
+    printed = dict(re.findall(r"^\s+(\S+) ([0-9.]+)$", second, re.MULTILINE))
+    assert "depth metrics over 1 frames" in second
+    for name in ("abs_rel", "rmse", "delta_1.25"):
+        assert abs(float(printed[name]) - expected[name]) < 1e-4, name
+
+
+def test_scan_needs_the_pose_convention(tmp_path: Path, capsys) -> None:
+    folder = make_folder(tmp_path / "scene")
+    assert main(["scan", str(folder), "--out", str(tmp_path / "o")]) == 2
+    assert "give --pose-convention" in capsys.readouterr().err
