@@ -14,7 +14,7 @@ import json
 import logging
 import time
 import tomllib
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import torch
@@ -30,6 +30,10 @@ from model_export.official import load_official_checkpoint
 
 log = logging.getLogger("mvs2d.train")
 
+TRAINING_DATA = (
+    "synthetic rendered rooms and object clutter (model_export.data; scikit-image photos and "
+    "procedural textures), 3-view groups, 5-50 cm baselines"
+)
 VALIDATION_SEED_BASE = 900_000_000
 """Validation seeds: disjoint from training (steps never reach them) and from the test split."""
 CONFIDENCE_CLAMP = {"dtu": (0.01, 50.0)}
@@ -239,10 +243,27 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         fetch_start = time.perf_counter()
     progress.close()
     final = out / "model.safetensors"
+    weights = f"trained by mvs2d-train for {step} steps"
     save_checkpoint(
-        model.cpu().eval(), final, extra={"weights": f"trained by mvs2d-train for {step} steps"}
+        model.cpu().eval(), final, extra={"weights": weights, "training_data": TRAINING_DATA}
     )
     return final
+
+
+def snapshot(out_dir: Path, path: Path, dtype: torch.dtype = torch.float16) -> int:
+    """Write the run's latest state (``out_dir/last.pt``) as a safetensors checkpoint; returns its step."""
+    config = TrainConfig(**json.loads((out_dir / "config.json").read_text()))
+    state = torch.load(out_dir / "last.pt", map_location="cpu", weights_only=True)
+    model = build_initial_model(replace(config, init_official="", init_checkpoint=""))
+    model.load_state_dict(state["model"])
+    step = int(state["step"])
+    weights = (
+        f"mvs2d-train from scratch on synthetic scenes, {step} steps of batch {config.batch_size}"
+    )
+    save_checkpoint(
+        model.eval(), path, dtype=dtype, extra={"weights": weights, "training_data": TRAINING_DATA}
+    )
+    return step
 
 
 def _save_state(path: Path, model: MVS2D, optimizer: torch.optim.Optimizer, step: int) -> None:
@@ -258,13 +279,24 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="mvs2d-train", description=__doc__.split("\n")[0])
     parser.add_argument("--config", type=Path, help="TOML file of TrainConfig settings")
     parser.add_argument("--resume", action="store_true", help="continue out_dir/last.pt")
+    parser.add_argument(
+        "--snapshot", type=Path, help="only write out_dir/last.pt as fp16 safetensors here"
+    )
     for f in fields(TrainConfig):
         kind = f.type if f.type in (int, float, str) else str
         parser.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind, default=None)
     args = vars(parser.parse_args(argv))
-    config_path, resume = args.pop("config"), args.pop("resume")
+    config_path, resume, snapshot_path = (
+        args.pop("config"),
+        args.pop("resume"),
+        args.pop("snapshot"),
+    )
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     config = load_train_config(config_path, args)
+    if snapshot_path is not None:
+        step = snapshot(Path(config.out_dir), snapshot_path)
+        print(f"wrote {snapshot_path} (step {step})")
+        return 0
     final = train(config, resume=resume)
     print(f"wrote {final}")
     return 0

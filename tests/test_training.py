@@ -5,7 +5,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file
 
-from model_export.train import TrainConfig, load_train_config, train
+from model_export.train import TrainConfig, load_train_config, snapshot, train
 
 TINY = dict(
     steps=4,
@@ -30,6 +30,13 @@ def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path: Path) -> None:
     assert a.keys() == b.keys()
     for name in a:
         assert torch.equal(a[name], b[name]), name
+    # the run state can be written out as our fp16 checkpoint (how the bundled model is made)
+    step = snapshot(tmp_path / "b", tmp_path / "snapshot.safetensors")
+    snap = load_file(str(tmp_path / "snapshot.safetensors"))
+    assert step == 4 and snap["refine.out.weight"].dtype == torch.float16
+    torch.testing.assert_close(
+        snap["refine.out.weight"].float(), b["refine.out.weight"], atol=1e-3, rtol=1e-3
+    )
     log = (tmp_path / "b" / "log.jsonl").read_text().splitlines()
     assert [line.count('"step": 3') for line in log].count(1) == 1
 

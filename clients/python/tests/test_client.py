@@ -21,6 +21,19 @@ from mvs2d_client.png import encode_png
 WORKING = (96, 128)
 
 
+def frames_request(scannet: dict, **overrides) -> dict:
+    """Keyword arguments of ``depth`` for the real ScanNet frames."""
+    request = dict(
+        source=scannet["images"][0],
+        references=scannet["images"][1:],
+        intrinsics=scannet["K"],
+        poses=scannet["poses"],
+        pose_convention="world_to_camera",
+        working_resolution=WORKING,
+    )
+    return request | overrides
+
+
 def test_result_equals_the_engine_in_process(server, scannet) -> None:
     expected_path = os.environ.get("MVS2D_EXPECTED_DEPTH")
     if not expected_path:
@@ -29,14 +42,7 @@ def test_result_equals_the_engine_in_process(server, scannet) -> None:
         )
     expected = np.load(expected_path)
     with Client(server.url) as client:
-        result = client.depth(
-            scannet["images"][0],
-            scannet["images"][1:],
-            scannet["K"],
-            scannet["poses"],
-            "world_to_camera",
-            working_resolution=WORKING,
-        )
+        result = client.depth(**frames_request(scannet))
         assert client.ready() and client.model()["variant"] == "scannet"
     assert result.depth.shape == (480, 640) and result.depth.dtype == np.float32
     np.testing.assert_allclose(result.depth, expected["depth"], atol=1e-5)
@@ -49,24 +55,10 @@ def test_result_equals_the_engine_in_process(server, scannet) -> None:
 def test_the_async_client_gives_the_same(server, scannet) -> None:
     async def run():
         async with AsyncClient(server.url) as client:
-            return await client.depth(
-                scannet["images"][0],
-                scannet["images"][1:],
-                scannet["K"],
-                scannet["poses"],
-                "world_to_camera",
-                working_resolution=WORKING,
-            )
+            return await client.depth(**frames_request(scannet))
 
     with Client(server.url) as client:
-        sync = client.depth(
-            scannet["images"][0],
-            scannet["images"][1:],
-            scannet["K"],
-            scannet["poses"],
-            "world_to_camera",
-            working_resolution=WORKING,
-        )
+        sync = client.depth(**frames_request(scannet))
     np.testing.assert_array_equal(asyncio.run(run()).depth, sync.depth)
 
 
@@ -152,14 +144,7 @@ def test_a_503_with_retry_after_is_retried_then_succeeds(server, scannet) -> Non
         t.start()
         threading.Event().wait(0.3)
     with Client(server.url, retries=10) as client:
-        result = client.depth(
-            scannet["images"][0],
-            scannet["images"][1:],
-            scannet["K"],
-            scannet["poses"],
-            "world_to_camera",
-            working_resolution=WORKING,
-        )
+        result = client.depth(**frames_request(scannet))
     for t in threads:
         t.join()
     assert result.depth.shape == (480, 640)
