@@ -177,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variant", choices=sorted(VARIANTS), help="with --official-checkpoint")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--training-data", help="what the weights were trained on (metadata)")
+    parser.add_argument("--int8", type=Path, help="also write an int8 (QDQ) twin here")
     args = parser.parse_args(argv)
     try:
         if args.official_checkpoint:
@@ -203,4 +204,9 @@ def main(argv: list[str] | None = None) -> int:
         args.out.unlink()
         return 1
     print(f"wrote {args.out}: verified against PyTorch, worst {worst:.2e} of the depth range")
+    if args.int8:
+        from model_export.quantize import quantize_int8
+
+        quantize_int8(args.out, args.int8, model.config.training_resolution)
+        print(f"wrote {args.int8}: int8 twin (check it with benchmarks/quantize_int8.py)")
     return 0

@@ -1,0 +1,72 @@
+"""An int8 engine: static QDQ quantisation of the convolutions, per-channel int8 weights and
+uint8 activations, calibrated on rendered scenes (onnxruntime.quantization).
+
+On this CPU (AVX-512 VNNI) it runs 1.6-1.8x faster than fp32 and moved AbsRel on the real
+ScanNet frames by +0.3-0.4% (benchmarks/quantize_int8.py; docs/engine.md).
+"""
+
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import onnx
+from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+from onnxruntime.quantization.shape_inference import quant_pre_process
+
+from model_export.batching import network_inputs
+from model_export.data.synthetic import SyntheticDataset
+from mvs2d_contract.onnx_io import INPUTS
+
+CALIBRATION_SEED_OFFSET = 800_000_000
+"""Calibration scenes: seeds apart from training, validation and the test split."""
+
+
+class SyntheticCalibration(CalibrationDataReader):
+    """``count`` rendered scenes at ``size`` (H, W) as onnxruntime feeds."""
+
+    def __init__(self, size: tuple[int, int], count: int, views: int = 3) -> None:
+        feeds = []
+        for sample in SyntheticDataset("train", count, views, size, offset=CALIBRATION_SEED_OFFSET):
+            inputs = network_inputs(
+                sample["images"][None], sample["intrinsics"][None], sample["world_to_camera"][None]
+            )
+            feeds.append(
+                {
+                    name: np.ascontiguousarray(t.numpy())
+                    for name, t in zip(INPUTS, inputs, strict=True)
+                }
+            )
+        self.feeds = iter(feeds)
+
+    def get_next(self) -> dict[str, np.ndarray] | None:
+        return next(self.feeds, None)
+
+
+def quantize_int8(fp32_model: Path, out: Path, size: tuple[int, int], count: int = 16) -> None:
+    """Write the int8 twin of ``fp32_model`` to ``out``, keeping its metadata (its ``weights``
+    entry says it was quantised)."""
+    with tempfile.TemporaryDirectory() as folder:
+        prepared = Path(folder) / "prepared.onnx"
+        quant_pre_process(str(fp32_model), str(prepared), skip_symbolic_shape=True)
+        quantize_static(
+            str(prepared),
+            str(out),
+            SyntheticCalibration(size, count),
+            quant_format=QuantFormat.QDQ,
+            per_channel=True,
+            op_types_to_quantize=["Conv"],
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+        )
+    source = {
+        p.key: p.value for p in onnx.load(str(fp32_model), load_external_data=False).metadata_props
+    }
+    source["weights"] += (
+        f" (int8 QDQ: per-channel conv weights, calibrated on {count} rendered scenes)"
+    )
+    model = onnx.load(str(out))
+    del model.metadata_props[:]
+    for key, value in source.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
+    onnx.save(model, str(out))

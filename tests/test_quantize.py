@@ -1,0 +1,34 @@
+"""The int8 twin keeps the contract and quantises the convolutions."""
+
+from pathlib import Path
+
+import numpy as np
+import onnx
+
+from fixtures import scannet_frames
+from model_export.quantize import quantize_int8
+from service.engine import DepthEngine, EngineOptions
+
+
+def test_int8_twin(tmp_path: Path, exported_models) -> None:
+    out = tmp_path / "int8.onnx"
+    quantize_int8(exported_models("scannet"), out, (64, 96), count=2)
+    graph = onnx.load(str(out))
+    ops = {n.op_type for n in graph.graph.node}
+    assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= ops
+    int8_weights = [t for t in graph.graph.initializer if t.data_type == onnx.TensorProto.INT8]
+    assert len(int8_weights) > 50  # every convolution's weights are stored as int8
+    engine = DepthEngine(out, EngineOptions(warmup=False))
+    assert "int8 QDQ" in engine.metadata.weights and engine.metadata.variant == "scannet"
+    f = scannet_frames()
+    images = f["images"]
+    result = engine.estimate(
+        images[0],
+        list(images[1:]),
+        f["K"],
+        f["poses"],
+        "world_to_camera",
+        working_resolution=(96, 128),
+    )
+    assert result.depth.shape == (480, 640) and np.isfinite(result.depth).all()
+    assert out.stat().st_size < 0.4 * exported_models("scannet").stat().st_size
