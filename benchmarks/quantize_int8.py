@@ -8,10 +8,8 @@ depth change, and AbsRel on the real frames for both. Not part of CI.
 """
 
 import argparse
-import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import cv2
@@ -19,7 +17,9 @@ import numpy as np
 import onnxruntime as ort
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "benchmarks")]
+
+from profile_engine import median_seconds  # noqa: E402
 
 from model_export.metrics import depth_metrics  # noqa: E402
 from model_export.quantize import quantize_int8  # noqa: E402
@@ -51,16 +51,6 @@ def feed(
     )
 
 
-def median_seconds(session: ort.InferenceSession, inputs: dict, repeats: int = 5) -> float:
-    session.run(None, inputs)
-    times = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        session.run(None, inputs)
-        times.append(time.perf_counter() - started)
-    return statistics.median(times)
-
-
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--model", required=True)
@@ -84,7 +74,7 @@ def main() -> None:
                 frames["poses"],
                 working,
             )
-            a, b = median_seconds(fp32, inputs), median_seconds(int8, inputs)
+            a, b = median_seconds(fp32, inputs, 5), median_seconds(int8, inputs, 5)
             depth32 = fp32.run(["depth"], inputs)[0][0, 0]
             depth8 = int8.run(["depth"], inputs)[0][0, 0]
             gt = cv2.resize(frames["depth"], working[::-1], interpolation=cv2.INTER_NEAREST)

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 import torch
+from onnx import numpy_helper
 from torch import nn
 
 from model_export.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_metadata
@@ -93,8 +94,38 @@ def random_inputs(references: int, height: int, width: int, seed: int, unit: flo
     )
 
 
-def export_onnx(model: MVS2D, out: Path, metadata: ModelMetadata) -> None:
-    """Trace ``model`` (eval mode, fp32) to ``out`` with ``metadata`` as metadata_props.
+def store_weights_as_fp16(graph: onnx.ModelProto, min_elements: int = 1024) -> None:
+    """Keep large float32 initializers as float16 behind a Cast to float32.
+
+    onnxruntime folds the Casts when it loads the model, so it computes in fp32 with the
+    fp16-rounded weights (exactly those of an fp16 checkpoint) from a file half the size.
+    """
+    casts = []
+    for index, initializer in enumerate(list(graph.graph.initializer)):
+        if (
+            initializer.data_type != onnx.TensorProto.FLOAT
+            or np.prod(initializer.dims) < min_elements
+        ):
+            continue
+        half = numpy_helper.from_array(
+            numpy_helper.to_array(initializer).astype(np.float16), f"{initializer.name}_fp16"
+        )
+        casts.append(
+            onnx.helper.make_node(
+                "Cast", [half.name], [initializer.name], to=onnx.TensorProto.FLOAT
+            )
+        )
+        graph.graph.initializer[index].CopyFrom(half)
+    nodes = list(graph.graph.node)
+    del graph.graph.node[:]
+    graph.graph.node.extend(casts + nodes)
+
+
+def export_onnx(
+    model: MVS2D, out: Path, metadata: ModelMetadata, fp16_weights: bool = False
+) -> None:
+    """Trace ``model`` (eval mode, fp32) to ``out`` with ``metadata`` as metadata_props
+    (``fp16_weights``: see :func:`store_weights_as_fp16`).
 
     The tracer leaves modules in its own state, so a copy is traced and ``model`` is untouched.
     """
@@ -130,6 +161,8 @@ def export_onnx(model: MVS2D, out: Path, metadata: ModelMetadata) -> None:
         entry = graph.metadata_props.add()
         entry.key, entry.value = key, value
     graph.producer_name = "mvs2d-export"
+    if fp16_weights:
+        store_weights_as_fp16(graph)
     onnx.checker.check_model(graph, full_check=True)
     onnx.save(graph, str(out))
 
@@ -178,6 +211,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--training-data", help="what the weights were trained on (metadata)")
     parser.add_argument("--int8", type=Path, help="also write an int8 (QDQ) twin here")
+    parser.add_argument(
+        "--fp16-weights",
+        action="store_true",
+        help="store weights as fp16 (half the file; computes in fp32)",
+    )
     args = parser.parse_args(argv)
     try:
         if args.official_checkpoint:
@@ -196,7 +234,9 @@ def main(argv: list[str] | None = None) -> int:
     except CheckpointError as err:
         print(f"mvs2d-export: {err}", file=sys.stderr)
         return 2
-    export_onnx(model, args.out, model_metadata(model, training_data, weights))
+    if args.fp16_weights:  # verify against the network with the weights the file holds
+        model = model.half().float()
+    export_onnx(model, args.out, model_metadata(model, training_data, weights), args.fp16_weights)
     try:
         worst = verify_onnx(model, args.out)
     except RuntimeError as err:

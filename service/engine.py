@@ -11,6 +11,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import onnxruntime as ort
@@ -167,7 +168,20 @@ class DepthEngine:
         unit_scale: float = 1.0,
         working_resolution: tuple[int, int] | None = None,
     ) -> PreparedInput:
-        """Validate and convert one request (see :meth:`estimate` for the arguments)."""
+        """Validate and convert one request to network inputs at the working resolution.
+
+        Args:
+            source: [h, w, 3] RGB (or [h, w] grey), uint8, uint16 or float in [0, 1].
+            references: the other views, each of any size.
+            intrinsics: [3, 3] shared, or [V, 3, 3] one per view (source first), in pixels of
+                each view's own image.
+            poses: [V, 4, 4], source first, in ``pose_convention`` (``world_to_camera`` or
+                ``camera_to_world``) and ``axes`` (``opencv`` or ``opengl``).
+            unit_scale: metres per caller unit (translations and the returned depth are in
+                caller units).
+            working_resolution: (H, W) multiples of 32; default: the model's training pixel
+                count at the source's aspect ratio.
+        """
         started = time.perf_counter()
         if self.multi_view and not references:
             raise InputError("references", "this model needs at least one reference image")
@@ -249,41 +263,9 @@ class DepthEngine:
         result.timings["postprocess"] = time.perf_counter() - started
         return result
 
-    def estimate(
-        self,
-        source: np.ndarray,
-        references: list[np.ndarray],
-        intrinsics: np.ndarray,
-        poses: np.ndarray,
-        pose_convention: str,
-        axes: str = "opencv",
-        unit_scale: float = 1.0,
-        working_resolution: tuple[int, int] | None = None,
-    ) -> DepthResult:
-        """Depth of ``source``.
-
-        Args:
-            source: [h, w, 3] RGB (or [h, w] grey), uint8, uint16 or float in [0, 1].
-            references: the other views, each of any size.
-            intrinsics: [3, 3] shared, or [V, 3, 3] one per view (source first), in pixels of
-                each view's own image.
-            poses: [V, 4, 4], source first, in ``pose_convention`` (``world_to_camera`` or
-                ``camera_to_world``) and ``axes`` (``opencv`` or ``opengl``).
-            unit_scale: metres per caller unit (translations and the returned depth are in
-                caller units).
-            working_resolution: (H, W) multiples of 32; default: the model's training pixel
-                count at the source's aspect ratio.
-        """
-        item = self.prepare(
-            source,
-            references,
-            intrinsics,
-            poses,
-            pose_convention,
-            axes,
-            unit_scale,
-            working_resolution,
-        )
+    def estimate(self, *args: Any, **kwargs: Any) -> DepthResult:
+        """Depth of one request: :meth:`prepare` (same arguments), :meth:`infer`, :meth:`finish`."""
+        item = self.prepare(*args, **kwargs)
         return self.finish(item, self.infer([item])[0])
 
 

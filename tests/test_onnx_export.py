@@ -134,3 +134,26 @@ def test_export_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
         {p.key: p.value for p in onnx.load(str(out)).metadata_props}
     )
     assert metadata.weights == "original MVS2D release checkpoint model.pth"
+
+
+def test_the_bundled_model_is_the_export_of_the_bundled_checkpoint() -> None:
+    """The service's default model: fp16-stored weights (half the file), computing in fp32 what
+    the committed fp16 checkpoint computes; its metadata says what it was trained on."""
+    from model_export import load_checkpoint
+    from service.engine import DepthEngine, EngineOptions
+    from service.settings import BUNDLED_MODEL
+
+    checkpoint = (
+        Path(__file__).resolve().parents[1]
+        / "checkpoints"
+        / "mvs2d_scannet_synthetic.fp16.safetensors"
+    )
+    model = load_checkpoint(checkpoint)
+    assert verify_onnx(model, BUNDLED_MODEL) < 1e-4
+    graph = onnx.load(str(BUNDLED_MODEL))
+    assert any(t.data_type == onnx.TensorProto.FLOAT16 for t in graph.graph.initializer)
+    engine = DepthEngine(BUNDLED_MODEL, EngineOptions(warmup=False))
+    assert engine.metadata.training_resolution == model.config.training_resolution == (192, 256)
+    assert (
+        "synthetic" in engine.metadata.training_data and "from scratch" in engine.metadata.weights
+    )

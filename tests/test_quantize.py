@@ -5,9 +5,10 @@ from pathlib import Path
 import numpy as np
 import onnx
 
-from fixtures import scannet_frames
 from model_export.quantize import quantize_int8
 from service.engine import DepthEngine, EngineOptions
+
+from fixtures import scannet_frames
 
 
 def test_int8_twin(tmp_path: Path, exported_models) -> None:
