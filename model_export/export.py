@@ -98,7 +98,8 @@ def store_weights_as_fp16(graph: onnx.ModelProto, min_elements: int = 1024) -> N
     """Keep large float32 initializers as float16 behind a Cast to float32.
 
     onnxruntime folds the Casts when it loads the model, so it computes in fp32 with the
-    fp16-rounded weights (exactly those of an fp16 checkpoint) from a file half the size.
+    fp16-rounded weights (exactly those of an fp16 checkpoint) from a file half the size. The
+    graph must hold the network's own weights, not batch-norm-fused ones (see export_onnx).
     """
     casts = []
     for index, initializer in enumerate(list(graph.graph.initializer)):
@@ -155,6 +156,9 @@ def export_onnx(
             input_names=list(INPUTS),
             output_names=list(names),
             dynamic_axes=axes,
+            # With fp16 storage, keep batch norms as nodes: folded into the convolutions first,
+            # the fused weights would be rounded too (onnxruntime fuses them at load, in fp32).
+            do_constant_folding=not fp16_weights,
         )
         graph = onnx.load(str(traced))
     for key, value in metadata.to_props().items():
@@ -210,7 +214,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--variant", choices=sorted(VARIANTS), help="with --official-checkpoint")
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--training-data", help="what the weights were trained on (metadata)")
-    parser.add_argument("--int8", type=Path, help="also write an int8 (QDQ) twin here")
+    parser.add_argument(
+        "--int8",
+        type=Path,
+        help="also write an int8 (QDQ) twin here (experimental: check its accuracy first)",
+    )
     parser.add_argument(
         "--fp16-weights",
         action="store_true",
