@@ -29,3 +29,20 @@ def test_no_valid_pixels_gives_nan_and_mean_skips_it() -> None:
     assert all(math.isnan(empty[name]) for name in METRIC_NAMES)
     full = depth_metrics(np.ones(3), np.ones(3), 0.5, 10)
     assert mean_metrics([empty, full])["abs_rel"] == 0.0
+
+
+def test_the_client_computes_the_same_metrics() -> None:
+    """The client package keeps its own copy (it is installed alone); the two must agree."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "clients" / "python"))
+    from mvs2d_client.metrics import NAMES
+    from mvs2d_client.metrics import depth_metrics as client_metrics
+
+    rng = np.random.default_rng(0)
+    gt = rng.uniform(0.1, 12, size=(40, 50))
+    pred = gt * rng.uniform(0.7, 1.4, size=gt.shape)
+    ours, theirs = depth_metrics(pred, gt, 0.3, 10.1), client_metrics(pred, gt, 0.3, 10.1)
+    for name in NAMES:
+        assert theirs[name] == pytest.approx(ours[name], rel=1e-12), name
