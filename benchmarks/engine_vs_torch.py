@@ -35,8 +35,6 @@ def child(
     import statistics
     import time
 
-    import numpy as np
-
     sys.path.insert(0, str(ROOT))
     from model_export.export import random_inputs
     from mvs2d_contract.onnx_io import INPUTS
@@ -79,7 +77,6 @@ def child(
         "median": statistics.median(times),
         "peak_mib": peak_mib,
         "flops": flops,
-        "np": np.__version__,
     }
 
 

@@ -1,4 +1,4 @@
-"""The training side of mvs2d: the MVS2D network, checkpoints, and (later) training and export."""
+"""The training side of mvs2d: the MVS2D network, checkpoints, data, training, evaluation, export."""
 
 from model_export.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from model_export.config import DEPTH_CODES, VARIANTS, MVS2DConfig, get_config

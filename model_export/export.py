@@ -43,7 +43,13 @@ class _Exported(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, source, references, intrinsics, ref_from_source):  # noqa: ANN001, ANN201
+    def forward(
+        self,
+        source: torch.Tensor,
+        references: torch.Tensor,
+        intrinsics: torch.Tensor,
+        ref_from_source: torch.Tensor,
+    ) -> tuple[torch.Tensor, ...]:
         out = self.model(source, references, intrinsics, ref_from_source)
         names = output_names(self.model)
         return tuple(out[name] for name in names)

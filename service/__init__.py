@@ -1,1 +1,1 @@
-"""The runtime: onnxruntime depth engine (and, later, the HTTP service). Never imports torch."""
+"""The runtime: the onnxruntime depth engine and the HTTP service. Never imports torch."""

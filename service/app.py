@@ -294,7 +294,8 @@ def create_app(settings: Settings, engine: DepthEngine | None = None) -> FastAPI
 
 
 def _warm_up(engine: DepthEngine, state: dict) -> None:
-    engine._warm_up()
+    """Warm the engine up off the event loop, then mark the app ready."""
+    engine.warm_up()
     state["ready"] = True
     log.info(
         "model ready", extra={"fields": {"model": engine.model_id, "provider": engine.provider}}
@@ -319,11 +320,7 @@ async def _parse(request: Request, settings: Settings) -> tuple[DepthOptions, by
         parsed = DepthJSONRequest.model_validate(payload)
         source = _base64(parsed.source, "source", None)
         references = [_base64(r, "references", i) for i, r in enumerate(parsed.references)]
-        return (
-            DepthOptions.model_validate(parsed.model_dump(exclude={"source", "references"})),
-            source,
-            references,
-        )
+        return parsed, source, references  # a DepthJSONRequest is DepthOptions plus the images
     if media == "multipart/form-data":
         try:
             form = await request.form(
@@ -462,7 +459,7 @@ def _answer(
         content, invalid = encoding.depth_png(result.depth * options.unit_scale)
         headers["X-Depth-Unit"] = "mm (16-bit PNG, 0 = no depth)"
         headers["X-Depth-Invalid-Pixels"] = str(invalid)
-        content, media = content, "image/png"
+        media = "image/png"
     timings["encode"] = time.perf_counter() - encode_started
     headers["Server-Timing"] = ", ".join(f"{k};dur={v * 1000:.2f}" for k, v in timings.items())
     if warnings:

@@ -122,7 +122,7 @@ class DepthEngine:
         self.input_names = list(ranks)
         self.model_id = f"{self.metadata.variant}-{_sha256(self.path)[:12]}"
         if self.options.warmup:
-            self._warm_up()
+            self.warm_up()
 
     @property
     def provider(self) -> str:
@@ -148,7 +148,8 @@ class DepthEngine:
         settings.execution_mode = EXECUTION_MODE[o.execution_mode]
         return ort.InferenceSession(str(self.path), settings, providers=["CPUExecutionProvider"])
 
-    def _warm_up(self) -> None:
+    def warm_up(self) -> None:
+        """One inference at the training size, so the first request pays no start-up cost."""
         height, width = self.metadata.training_resolution
         views = max(2, self.metadata.trained_views) if self.multi_view else 1
         image = np.full((height, width, 3), 0.5, dtype=np.float32)
