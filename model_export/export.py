@@ -33,7 +33,15 @@ VERIFY_CASES: tuple[tuple[int, int, int], ...] = (
 )
 """(references, height, width) of the self-check scenes."""
 VERIFY_TOLERANCE = 1e-3
-"""Max |onnxruntime - torch| allowed, relative to the depth range."""
+"""Max |onnxruntime - torch| allowed for depth and uncertainty, relative to the depth range."""
+CONFIDENCE_TOLERANCE = 1e-3
+CONFIDENCE_OUTLIERS = 0.01
+"""Confidence may differ by more than CONFIDENCE_TOLERANCE on at most this fraction of pixels.
+
+Confidence is the mass within +-``confidence_window`` anchors of the expected anchor: where that
+expectation sits on a window edge, a 1e-6 difference in it moves the window by one anchor and the
+confidence by the mass of that anchor. Those pixels are few; a wrong graph changes most pixels.
+"""
 
 
 class _Exported(nn.Module):
@@ -178,9 +186,11 @@ def export_onnx(
 
 
 def verify_onnx(model: MVS2D, path: Path, threads: int = 0) -> float:
-    """Max |onnxruntime - torch| over :data:`VERIFY_CASES`, relative to the depth range.
+    """Max |onnxruntime - torch| of depth (and uncertainty) over :data:`VERIFY_CASES`, relative
+    to the depth range.
 
-    Raises RuntimeError past :data:`VERIFY_TOLERANCE`.
+    Raises RuntimeError past :data:`VERIFY_TOLERANCE`, or where confidence differs by more than
+    :data:`CONFIDENCE_TOLERANCE` on more than :data:`CONFIDENCE_OUTLIERS` of the pixels.
     """
     import onnxruntime as ort
 
@@ -199,11 +209,19 @@ def verify_onnx(model: MVS2D, path: Path, threads: int = 0) -> float:
         with torch.inference_mode():
             theirs = model(*(torch.from_numpy(x) for x in inputs))
         for name, value in zip(names, ours, strict=True):
-            scale = span if name in ("depth", "uncertainty") else 1.0
-            diff = float(np.abs(value - theirs[name].numpy()).max()) / scale
+            error = np.abs(value - theirs[name].numpy())
             case = f"N={references} {height}x{width} {name}"
-            print(f"verify {case}: max |onnxruntime - torch| = {diff * scale:.3g}")
-            worst = max(worst, diff)
+            print(f"verify {case}: max |onnxruntime - torch| = {error.max():.3g}")
+            if name != "confidence":
+                worst = max(worst, float(error.max()) / span)
+                continue
+            outliers = float((error > CONFIDENCE_TOLERANCE).mean())
+            if outliers > CONFIDENCE_OUTLIERS:
+                raise RuntimeError(
+                    f"{case}: confidence differs by more than {CONFIDENCE_TOLERANCE} on "
+                    f"{outliers:.1%} of pixels (at most {CONFIDENCE_OUTLIERS:.0%}): "
+                    "the export is wrong"
+                )
     if worst > VERIFY_TOLERANCE:
         raise RuntimeError(
             f"onnxruntime differs from PyTorch by {worst:.3g} of the depth range "

@@ -1,5 +1,6 @@
 """The exported ONNX graph computes what the PyTorch network computes, at any N, H, W."""
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -117,6 +118,14 @@ def test_verification_catches_a_wrong_graph(tmp_path: Path, exported_models) -> 
     with torch.no_grad():
         other.refine.out.bias += 1.0  # the file no longer computes this model
     with pytest.raises(RuntimeError, match="the export is wrong"):
+        verify_onnx(other, exported_models("scannet"))
+
+
+def test_verification_catches_a_wrong_confidence(exported_models) -> None:
+    """Confidence is checked pixel by pixel: a graph with another window fails."""
+    other = load_official_checkpoint(deterministic_official_state_dict("scannet"), "scannet")
+    other.config = replace(other.config, confidence_window=4)
+    with pytest.raises(RuntimeError, match="confidence differs by more than 0.001 on"):
         verify_onnx(other, exported_models("scannet"))
 
 

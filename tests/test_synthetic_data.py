@@ -5,7 +5,14 @@ import pytest
 import torch
 
 from model_export.data.render import cast_rays
-from model_export.data.synthetic import TEST_SEED_BASE, SyntheticDataset, draw_scene, render_sample
+from model_export.data.synthetic import (
+    TEST_SEED_BASE,
+    SampleCache,
+    SyntheticDataset,
+    draw_scene,
+    fill_cache,
+    render_sample,
+)
 from model_export.epipolar import project_to_references, sample_references
 from mvs2d_contract import invert_rigid, ref_from_source
 
@@ -28,7 +35,7 @@ def test_a_scene_with_no_room_for_the_cameras_is_redrawn() -> None:
 
 def test_test_split_is_disjoint_from_training() -> None:
     test = SyntheticDataset("test", 5)
-    assert min(test.seeds) == TEST_SEED_BASE
+    assert min(test.distinct_seeds) == TEST_SEED_BASE
     with pytest.raises(ValueError, match="reach the test split"):
         SyntheticDataset("train", 10, offset=TEST_SEED_BASE - 5)
 
@@ -75,3 +82,31 @@ def test_views_are_photo_consistent() -> None:
             out.append(error[inside].median().item())
     assert np.mean(errors) < 0.01
     assert np.mean(errors) < 0.3 * np.mean(controls)
+
+
+def test_a_scene_pool_repeats_its_seeds() -> None:
+    dataset = SyntheticDataset("train", 10, size=SIZE, offset=100, scene_pool=4)
+    assert [dataset.seed(i) for i in range(10)] == [100, 101, 102, 103] * 2 + [100, 101]
+    assert list(dataset.distinct_seeds) == [100, 101, 102, 103]
+    with pytest.raises(IndexError, match="sample 10 of a dataset of 10"):
+        dataset[10]
+    with pytest.raises(ValueError, match="scene_pool must be >= 0"):
+        SyntheticDataset("train", 10, scene_pool=-1)
+
+
+def test_the_cache_returns_exact_renders_and_reads_what_it_holds(tmp_path) -> None:
+    cache = SampleCache(tmp_path)
+    dataset = SyntheticDataset("train", 3, size=SIZE, offset=5, scene_pool=2, cache=cache)
+    assert fill_cache([dataset], workers=2) == 2
+    assert fill_cache([dataset], workers=2) == 0  # nothing left to render
+    for index in range(3):
+        cached, rendered = dataset[index], render_sample(dataset.seed(index), size=SIZE)
+        for key in rendered:
+            assert torch.equal(cached[key], rendered[key]), key
+    # a cached file is read, not rendered again: a changed file comes back changed
+    path = cache.path(5, 3, SIZE)
+    altered = torch.load(path, weights_only=True)
+    altered["images"] = torch.zeros_like(altered["images"])
+    torch.save(altered, path)
+    assert float(dataset[0]["images"].abs().max()) == 0.0
+    assert not list(tmp_path.rglob("*.tmp"))

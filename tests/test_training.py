@@ -1,11 +1,22 @@
 """Training lowers the loss, and a resumed run is the same run."""
 
+import json
 from pathlib import Path
 
+import pytest
 import torch
 from safetensors.torch import load_file
 
-from model_export.train import TrainConfig, load_train_config, snapshot, train
+from model_export.checkpoint import read_checkpoint_metadata
+from model_export.train import (
+    TrainConfig,
+    cpu_has_bf16_matmul,
+    load_train_config,
+    render_pool,
+    resolve_precision,
+    snapshot,
+    train,
+)
 
 TINY = dict(
     steps=4,
@@ -42,8 +53,6 @@ def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path: Path) -> None:
 
 
 def test_training_lowers_the_loss_on_a_fixed_batch(tmp_path: Path) -> None:
-    import json
-
     from model_export.batching import network_inputs
     from model_export.config import get_config
     from model_export.data.synthetic import render_sample
@@ -80,3 +89,55 @@ def test_config_file_and_flags(tmp_path: Path) -> None:
         assert "unknown settings ['stepz']" in str(err)
     else:
         raise AssertionError("a misspelt setting was accepted")
+
+
+def test_auto_precision_is_bf16_exactly_where_the_cpu_multiplies_bf16(tmp_path: Path) -> None:
+    cpuinfo = tmp_path / "cpuinfo"
+    for flags, expected in [
+        ("fpu avx2 avx512f avx512_vnni", False),
+        ("fpu avx512f avx512_bf16", True),  # AMD EPYC (Zen 4)
+        ("fpu avx512f amx_tile amx_bf16", True),  # Intel Sapphire Rapids
+    ]:
+        cpuinfo.write_text(f"processor\t: 0\nflags\t\t: {flags}\n")
+        assert cpu_has_bf16_matmul(cpuinfo) is expected, flags
+    assert cpu_has_bf16_matmul(tmp_path / "absent") is False
+    here = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    native = any(f" {flag}" in here for flag in ("avx512_bf16", "amx_bf16"))
+    expected = torch.bfloat16 if native else None
+    assert resolve_precision("auto", torch.device("cpu")) == expected
+    assert resolve_precision("fp32", torch.device("cpu")) is None
+
+
+def test_a_rendered_pool_is_what_training_reads(tmp_path: Path) -> None:
+    config = TrainConfig(
+        **dict(TINY, steps=3, batch_size=2, validation_samples=2, validate_every=3),
+        scene_pool=2,
+        sample_cache=str(tmp_path / "cache"),
+        out_dir=str(tmp_path / "run"),
+    )
+    assert render_pool(config, workers=1) == 2 + 2  # pool and validation samples
+    assert render_pool(config, workers=1) == 0
+    files = sorted(p.name for p in (tmp_path / "cache").rglob("*.pt"))
+    assert files == ["0.pt", "1.pt", "900000000.pt", "900000001.pt"]
+    final = train(config)
+    assert sorted(p.name for p in (tmp_path / "cache").rglob("*.pt")) == files
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert log[0] == {"step": 0, "start": {"device": "cpu", "precision": "fp32"}}
+    assert log[-1]["step"] == 3 and "validation" in log[-1]
+    weights = read_checkpoint_metadata(final)["weights"]
+    assert weights == "mvs2d-train from scratch, 3 steps of batch 2 on a pool of 2 synthetic scenes"
+    with pytest.raises(ValueError, match="needs scene_pool > 0 and a sample_cache"):
+        render_pool(TrainConfig(**TINY, sample_cache=str(tmp_path / "cache")), workers=1)
+
+
+def test_a_fine_tuned_checkpoint_says_what_it_started_from(tmp_path: Path) -> None:
+    first = train(TrainConfig(**dict(TINY, steps=1), out_dir=str(tmp_path / "a")))
+    tuned = TrainConfig(
+        **dict(TINY, steps=2), init_checkpoint=str(first), out_dir=str(tmp_path / "b")
+    )
+    train(tuned)
+    snapshot(tmp_path / "b", tmp_path / "tuned.safetensors")
+    assert read_checkpoint_metadata(tmp_path / "tuned.safetensors")["weights"] == (
+        "mvs2d-train from scratch, 1 steps of batch 1 on fresh synthetic scenes; "
+        "then mvs2d-train 2 steps of batch 1 on fresh synthetic scenes"
+    )

@@ -4,9 +4,14 @@ A sample is a pure function of its seed. Training seeds are ``0 .. TEST_SEED_BAS
 split is the fixed seeds ``TEST_SEED_BASE + i``, never drawn in training.
 """
 
+import multiprocessing
+import os
+from pathlib import Path
+
 import numpy as np
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
 
 from model_export.data.render import Scene, render_view
 from model_export.data.scenes import (
@@ -97,8 +102,38 @@ def render_sample(
     }
 
 
+class SampleCache:
+    """Rendered samples kept on disk: ``folder/<views>v_<H>x<W>/<seed>.pt``, exact float32 copies.
+
+    A sample is a pure function of (seed, views, size), so a cached file stands for its render.
+    Files are written atomically (a crash mid-write leaves no partial file).
+    """
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder)
+
+    def path(self, seed: int, views: int, size: tuple[int, int]) -> Path:
+        return self.folder / f"{views}v_{size[0]}x{size[1]}" / f"{seed}.pt"
+
+    def sample(self, seed: int, views: int, size: tuple[int, int]) -> dict[str, torch.Tensor]:
+        """The cached render of ``seed``, rendered and stored first if it is not there."""
+        path = self.path(seed, views, size)
+        if path.exists():
+            return torch.load(path, weights_only=True)
+        sample = render_sample(seed, views, size)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        temporary = path.with_name(f"{path.stem}.{os.getpid()}.tmp")
+        torch.save(sample, temporary)
+        temporary.replace(path)
+        return sample
+
+
 class SyntheticDataset(torch.utils.data.Dataset):
-    """``split="train"``: sample i has seed ``offset + i``; ``"test"``: seed TEST_SEED_BASE + i."""
+    """``split="train"``: sample i has seed ``offset + i``; ``"test"``: seed TEST_SEED_BASE + i.
+
+    ``scene_pool`` > 0 repeats the first ``scene_pool`` seeds (sample i has seed
+    ``base + i % scene_pool``), so that with a ``cache`` each scene is rendered once.
+    """
 
     def __init__(
         self,
@@ -107,17 +142,55 @@ class SyntheticDataset(torch.utils.data.Dataset):
         views: int = 3,
         size: tuple[int, int] = (192, 256),
         offset: int = 0,
+        scene_pool: int = 0,
+        cache: SampleCache | None = None,
     ) -> None:
         if split not in ("train", "test"):
             raise ValueError(f"split must be 'train' or 'test', got {split!r}")
+        if scene_pool < 0:
+            raise ValueError(f"scene_pool must be >= 0 (0 = no pool), got {scene_pool}")
         base = TEST_SEED_BASE if split == "test" else offset
         if split == "train" and offset + length > TEST_SEED_BASE:
             raise ValueError("training seeds would reach the test split")
-        self.seeds = range(base, base + length)
-        self.views, self.size = views, size
+        self.length = length
+        self.distinct_seeds = range(base, base + min(length, scene_pool or length))
+        """The seeds this dataset draws from, each once."""
+        self.views, self.size, self.cache = views, size, cache
 
     def __len__(self) -> int:
-        return len(self.seeds)
+        return self.length
+
+    def seed(self, index: int) -> int:
+        if not 0 <= index < self.length:
+            raise IndexError(f"sample {index} of a dataset of {self.length}")
+        return self.distinct_seeds[index % len(self.distinct_seeds)]
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        return render_sample(self.seeds[index], self.views, self.size)
+        seed = self.seed(index)
+        if self.cache is None:
+            return render_sample(seed, self.views, self.size)
+        return self.cache.sample(seed, self.views, self.size)
+
+
+def _render_into_cache(job: tuple[SampleCache, int, tuple[int, int], int]) -> None:
+    """One pool worker's job: (cache, views, size, seed)."""
+    cache, views, size, seed = job
+    torch.set_num_threads(1)
+    cache.sample(seed, views, size)
+
+
+def fill_cache(datasets: list[SyntheticDataset], workers: int) -> int:
+    """Render every distinct seed of ``datasets`` that their cache lacks, in ``workers``
+    single-threaded processes; returns how many were rendered."""
+    jobs = []
+    for dataset in datasets:
+        if dataset.cache is None:
+            raise ValueError("fill_cache needs datasets with a cache")
+        for seed in dataset.distinct_seeds:
+            if not dataset.cache.path(seed, dataset.views, dataset.size).exists():
+                jobs.append((dataset.cache, dataset.views, dataset.size, seed))
+    with multiprocessing.get_context("spawn").Pool(max(workers, 1)) as pool:
+        done = pool.imap_unordered(_render_into_cache, jobs, chunksize=4)
+        for _ in tqdm(done, total=len(jobs), desc="render pool", dynamic_ncols=True):
+            pass
+    return len(jobs)
