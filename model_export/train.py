@@ -5,8 +5,9 @@ variant's depth range); for variants with the confidence head, the Laplacian los
 |d - gt| / b + log b with b = exp(log_uncertainty) clamped to [min_conf, max_conf]; colour
 augmentation shared by the views of a sample. The run state (model, optimiser, step) is saved to
 ``out_dir/last.pt`` every ``checkpoint_every`` steps, and ``--resume`` continues it exactly: the
-sample seeds of step s are fixed (``s * batch_size + j``). Losses and validation metrics are
-appended to ``out_dir/log.jsonl``.
+sample seeds of step s are fixed (``s * batch_size + j``, modulo ``scene_pool`` if set).
+Losses, data waits, validation metrics and each (re)start's device and precision are appended
+to ``out_dir/log.jsonl``.
 """
 
 import argparse
