@@ -12,6 +12,7 @@ from model_export.data.synthetic import (
     draw_scene,
     fill_cache,
     render_sample,
+    renderer_fingerprint,
 )
 from model_export.epipolar import project_to_references, sample_references
 from mvs2d_contract import invert_rigid, ref_from_source
@@ -105,6 +106,7 @@ def test_the_cache_returns_exact_renders_and_reads_what_it_holds(tmp_path) -> No
             assert torch.equal(cached[key], rendered[key]), key
     # a cached file is read, not rendered again: a changed file comes back changed
     path = cache.path(5, 3, SIZE)
+    assert path.parent.name == f"3v_48x64_{renderer_fingerprint()}"  # other code, other folder
     altered = torch.load(path, weights_only=True)
     altered["images"] = torch.zeros_like(altered["images"])
     torch.save(altered, path)

@@ -4,6 +4,8 @@ A sample is a pure function of its seed. Training seeds are ``0 .. TEST_SEED_BAS
 split is the fixed seeds ``TEST_SEED_BASE + i``, never drawn in training.
 """
 
+import functools
+import hashlib
 import multiprocessing
 import os
 from pathlib import Path
@@ -102,18 +104,30 @@ def render_sample(
     }
 
 
-class SampleCache:
-    """Rendered samples kept on disk: ``folder/<views>v_<H>x<W>/<seed>.pt``, exact float32 copies.
+@functools.cache
+def renderer_fingerprint() -> str:
+    """A hash of the renderer's source (this package's ``.py`` files): part of every cache path,
+    so that samples rendered by other code are never read back as this code's renders."""
+    digest = hashlib.sha256()
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        digest.update(path.read_bytes())
+    return digest.hexdigest()[:12]
 
-    A sample is a pure function of (seed, views, size), so a cached file stands for its render.
-    Files are written atomically (a crash mid-write leaves no partial file).
+
+class SampleCache:
+    """Rendered samples kept on disk, exact float32 copies:
+    ``folder/<views>v_<H>x<W>_<renderer_fingerprint()>/<seed>.pt``.
+
+    A sample is a pure function of (seed, views, size) for one renderer, so a cached file stands
+    for its render. Files are written atomically (a crash mid-write leaves no partial file).
     """
 
     def __init__(self, folder: str | Path) -> None:
         self.folder = Path(folder)
 
     def path(self, seed: int, views: int, size: tuple[int, int]) -> Path:
-        return self.folder / f"{views}v_{size[0]}x{size[1]}" / f"{seed}.pt"
+        group = f"{views}v_{size[0]}x{size[1]}_{renderer_fingerprint()}"
+        return self.folder / group / f"{seed}.pt"
 
     def sample(self, seed: int, views: int, size: tuple[int, int]) -> dict[str, torch.Tensor]:
         """The cached render of ``seed``, rendered and stored first if it is not there."""
