@@ -100,8 +100,8 @@ def cpu_has_bf16_matmul(cpuinfo: Path = Path("/proc/cpuinfo")) -> bool:
     False where unreadable).
 
     ``torch.backends.cpu.get_cpu_capability()`` names only the vector width ("AVX512"), which
-    does not tell. On this project's 2-core machines bf16 autocast trains 1.9x (AVX512-BF16, AMD
-    EPYC) to 2.3x (AMX, Intel) faster than fp32.
+    does not tell. On this project's 2-core machines bf16 autocast trains 1.7x (AVX512-BF16, AMD
+    EPYC; benchmarks/train_precision.py) to 2.3x (AMX, Intel; DESIGN.md) faster than fp32.
     """
     try:
         text = cpuinfo.read_text()
