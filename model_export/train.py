@@ -234,12 +234,12 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
     state_path = out / "last.pt"
     model = build_initial_model(config).to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
-    step = 0
+    step, start = 0, starting_point(config)
     if resume and state_path.exists():
         state = torch.load(state_path, map_location=device, weights_only=True)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
-        step = int(state["step"])
+        step, start = int(state["step"]), state.get("started_from", start)
         log.info("resumed %s at step %d", state_path, step)
     elif resume:
         log.info("nothing to resume in %s: starting at step 0", out)
@@ -285,7 +285,7 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
             log_file.write(json.dumps(record) + "\n")
             log_file.flush()
         if step % config.checkpoint_every == 0 or step == config.steps:
-            _save_state(state_path, model, optimizer, step)
+            _save_state(state_path, model, optimizer, step, start)
         if step % config.validate_every == 0 or step == config.steps:
             metrics = validate(model, config, device)
             log_file.write(json.dumps({"step": step, "validation": metrics}) + "\n")
@@ -300,21 +300,28 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
     save_checkpoint(
         model.cpu().eval(),
         final,
-        extra={"weights": provenance(config, step), "training_data": TRAINING_DATA},
+        extra={"weights": provenance(config, step, start), "training_data": TRAINING_DATA},
     )
     return final
 
 
-def provenance(config: TrainConfig, step: int) -> str:
-    """What a checkpoint of this run at ``step`` is: its start and its training."""
+def starting_point(config: TrainConfig) -> str:
+    """What the run's first weights are ("" = random init), read when the run starts and kept
+    in its state, so that a later change to the initial file cannot change the record."""
+    if config.init_official:
+        return f"original release checkpoint {Path(config.init_official).name}"
+    if config.init_checkpoint:
+        return read_checkpoint_metadata(config.init_checkpoint).get("weights", "unknown")
+    return ""
+
+
+def provenance(config: TrainConfig, step: int, start: str) -> str:
+    """What a checkpoint of this run at ``step`` is: its ``start`` and its training."""
     scenes = f"a pool of {config.scene_pool}" if config.scene_pool else "fresh"
     trained = f"{step} steps of batch {config.batch_size} on {scenes} synthetic scenes"
-    if config.init_official:
-        return f"original release checkpoint {Path(config.init_official).name}, then mvs2d-train {trained}"
-    if config.init_checkpoint:
-        parent = read_checkpoint_metadata(config.init_checkpoint).get("weights", "unknown")
-        return f"{parent}; then mvs2d-train {trained}"
-    return f"mvs2d-train from scratch, {trained}"
+    return (
+        f"{start}; then mvs2d-train {trained}" if start else f"mvs2d-train from scratch, {trained}"
+    )
 
 
 def _one_thread(_worker: int) -> None:
@@ -328,17 +335,24 @@ def snapshot(out_dir: Path, path: Path, dtype: torch.dtype = torch.float16) -> i
     model = build_initial_model(replace(config, init_official="", init_checkpoint=""))
     model.load_state_dict(state["model"])
     step = int(state["step"])
-    extra = {"weights": provenance(config, step), "training_data": TRAINING_DATA}
+    start = state["started_from"] if "started_from" in state else starting_point(config)
+    extra = {"weights": provenance(config, step, start), "training_data": TRAINING_DATA}
     save_checkpoint(model.eval(), path, dtype=dtype, extra=extra)
     return step
 
 
-def _save_state(path: Path, model: MVS2D, optimizer: torch.optim.Optimizer, step: int) -> None:
+def _save_state(
+    path: Path, model: MVS2D, optimizer: torch.optim.Optimizer, step: int, started_from: str
+) -> None:
     """Atomically write the run state (a crash mid-write leaves the previous one)."""
     temporary = path.with_suffix(".tmp")
-    torch.save(
-        {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "step": step}, temporary
-    )
+    state = {
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "step": step,
+        "started_from": started_from,
+    }
+    torch.save(state, temporary)
     temporary.replace(path)
 
 

@@ -7,7 +7,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from model_export.checkpoint import read_checkpoint_metadata
+from model_export.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from model_export.train import (
     TrainConfig,
     cpu_has_bf16_matmul,
@@ -136,6 +136,8 @@ def test_a_fine_tuned_checkpoint_says_what_it_started_from(tmp_path: Path) -> No
         **dict(TINY, steps=2), init_checkpoint=str(first), out_dir=str(tmp_path / "b")
     )
     train(tuned)
+    # the start is recorded when the run starts: replacing the initial file changes nothing
+    save_checkpoint(load_checkpoint(first), first, extra={"weights": "something else"})
     snapshot(tmp_path / "b", tmp_path / "tuned.safetensors")
     assert read_checkpoint_metadata(tmp_path / "tuned.safetensors")["weights"] == (
         "mvs2d-train from scratch, 1 steps of batch 1 on fresh synthetic scenes; "

@@ -203,6 +203,8 @@ def fill_cache(datasets: list[SyntheticDataset], workers: int) -> int:
         for seed in dataset.distinct_seeds:
             if not dataset.cache.path(seed, dataset.views, dataset.size).exists():
                 jobs.append((dataset.cache, dataset.views, dataset.size, seed))
+    if not jobs:  # nothing to render: start no processes
+        return 0
     with multiprocessing.get_context("spawn").Pool(max(workers, 1)) as pool:
         done = pool.imap_unordered(_render_into_cache, jobs, chunksize=4)
         for _ in tqdm(done, total=len(jobs), desc="render pool", dynamic_ncols=True):
