@@ -22,7 +22,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from model_export.checkpoint import load_checkpoint  # noqa: E402
-from model_export.train import load_train_config, train, validate  # noqa: E402
+from model_export.training.loop import train  # noqa: E402
+from model_export.training.settings import load_train_config  # noqa: E402
+from model_export.training.validation import validate  # noqa: E402
 
 LOG_EVERY = 10
 

@@ -1,15 +1,18 @@
-"""Build-and-serve check of the Docker image with ../shared/tools/container-build (buildah).
+"""Build-and-serve check of the Docker image with a ``container-build`` script (buildah).
 
     python deploy/container_smoke.py [--tag localhost/mvs2d:dev] [--no-build]
 
 Builds the image, checks that ``pip list`` inside shows no torch, starts ``mvs2d-serve`` inside
-it (the container shares the host's network), waits for /readyz (the cold start), sends the real
-ScanNet frames with the client SDK, and compares the depth with the in-process engine on the
+it (the container shares the host's network), waits for /readyz (the cold start), sends the
+sample scene (``examples/room``) with the client SDK, and compares the depth with the in-process engine on the
 same bundled model. Prints the image size, the cold start and one request's latency in the image
-and outside. Needs the client package (``pip install -e clients/python``). Not part of CI.
+and outside. Needs the client package (``pip install -e clients/python``) and the build script
+at ``$MVS2D_CONTAINER_BUILD`` (default: ``shared/tools/container-build`` beside the clone). Not
+part of CI.
 """
 
 import argparse
+import os
 import subprocess
 import sys
 import time
@@ -28,9 +31,11 @@ from mvs2d_client import Client  # noqa: E402
 from service.engine import DepthEngine  # noqa: E402
 from service.settings import BUNDLED_MODEL  # noqa: E402
 
-from fixtures import SCANNET, scannet_frames  # noqa: E402
+from fixtures import EXAMPLE, example_views  # noqa: E402
 
-BUILD = ROOT.parent / "shared" / "tools" / "container-build"
+BUILD = Path(
+    os.environ.get("MVS2D_CONTAINER_BUILD", ROOT.parent / "shared" / "tools" / "container-build")
+)
 
 
 def main() -> None:
@@ -82,14 +87,12 @@ def main() -> None:
                 raise RuntimeError("the server in the image did not become ready")
             time.sleep(0.2)
         cold_start = time.monotonic() - started
-        f = scannet_frames()
-        paths = [SCANNET / "rgb" / f"{i:06d}.jpg" for i in (2, 3, 4)]
+        f = example_views()
+        paths = [EXAMPLE / "rgb" / f"{i:06d}.jpg" for i in (0, 1, 2)]
         with Client(url) as client:
-            client.depth(
-                paths[0], paths[1:], f["K"], f["poses"], "world_to_camera"
-            )  # warm connection
+            client.depth(paths[0], paths[1:], f["K"], f["poses"], "camera_to_world")  # warm up
             t0 = time.perf_counter()
-            result = client.depth(paths[0], paths[1:], f["K"], f["poses"], "world_to_camera")
+            result = client.depth(paths[0], paths[1:], f["K"], f["poses"], "camera_to_world")
             in_image = time.perf_counter() - t0
             model = client.model()
     finally:
@@ -98,7 +101,7 @@ def main() -> None:
     engine = DepthEngine(BUNDLED_MODEL)
     images = [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in paths]
     t0 = time.perf_counter()
-    expected = engine.estimate(images[0], images[1:], f["K"], f["poses"], "world_to_camera")
+    expected = engine.estimate(images[0], images[1:], f["K"], f["poses"], "camera_to_world")
     outside = time.perf_counter() - t0
     difference = float(np.abs(result.depth - expected.depth).max())
     print(f"image {args.tag}: {size}; pip list: {len(names)} packages, no torch")

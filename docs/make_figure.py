@@ -1,6 +1,8 @@
 """The picture in docs/training.md: source, prediction, ground truth and error on the real frames.
 
-python docs/make_figure.py CHECKPOINT OUT.png
+python docs/make_figure.py CHECKPOINT SCANNET_FOLDER OUT.png
+
+SCANNET_FOLDER: ScanNet scene0708_00 as a ScanNet-style folder (frames 000002-000004).
 """
 
 import sys
@@ -13,9 +15,9 @@ import torch.nn.functional as F
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from model_export.batching import network_inputs  # noqa: E402
 from model_export.checkpoint import load_checkpoint  # noqa: E402
 from model_export.evaluation import network_predictor, scannet_folder  # noqa: E402
+from model_export.inputs import network_inputs  # noqa: E402
 from mvs2d_contract import scale_intrinsics  # noqa: E402
 
 
@@ -25,9 +27,8 @@ def colour(depth: np.ndarray, low: float, high: float) -> np.ndarray:
 
 
 def main() -> None:
-    checkpoint, out = sys.argv[1], sys.argv[2]
+    checkpoint, folder, out = sys.argv[1], Path(sys.argv[2]), sys.argv[3]
     model = load_checkpoint(checkpoint)
-    folder = ROOT.parent / "shared" / "fixtures" / "scannet_scene0708_00"
     (sample,) = scannet_folder(folder, 2, [3, 4])
     size = model.config.training_resolution
     images = F.interpolate(sample.images, size=size, mode="area")

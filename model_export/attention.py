@@ -1,7 +1,7 @@
 """Epipolar attention: fuse reference-view features into the source image's depth encoder.
 
-For each source pixel p at one encoder stage, the query q(p) attends over the K depth hypotheses
-d_1..d_K of every reference view i. The key of hypothesis k is the reference key map sampled where
+For each source pixel p at one encoder stage, the query q(p) attends over the D depth hypotheses
+d_1..d_D of every reference view i. The key of hypothesis k is the reference key map sampled where
 p at depth d_k projects; its value is the hypothesis' depth code times a mask code (one learned
 vector for "inside the reference image and in front of it", one for "outside"). The attention
 output, summed over views, is added to the encoder feature (paper Sec. 3.2).
@@ -19,7 +19,7 @@ INSIDE, OUTSIDE = 0, 1
 
 
 class DepthCode(nn.Module):
-    """The value vector of each depth hypothesis: ``weight`` [K, C].
+    """The value vector of each depth hypothesis: ``weight`` [D, C].
 
     ``learned`` is trained; ``cosine`` is the transformer's sinusoidal position code; ``linear`` is
     one random direction scaled by the hypothesis index; ``uniform`` is one random vector for all
@@ -63,7 +63,7 @@ class EpipolarAttention(nn.Module):
         num_hypotheses: int,
         depth_code: str,
         reduction: int,
-        trained_references: int,
+        trained_views: int,
     ) -> None:
         super().__init__()
         att_channels = channels // reduction
@@ -75,7 +75,8 @@ class EpipolarAttention(nn.Module):
         self.matching_out = nn.Conv2d(channels, channels, 1)
         self.encoder_out = nn.Conv2d(channels, channels, 1)
         self.scale = 1.0 / math.sqrt(att_channels)
-        self.trained_references = trained_references
+        self.trained_views = trained_views
+        """Views per training sample, source included: the view sum is scaled to its references."""
 
     def forward(
         self,
@@ -92,7 +93,7 @@ class EpipolarAttention(nn.Module):
             matching_features: [B, N+1, C, h, w] feature-extractor maps, source first.
             k_views: [B, N+1, 3, 3] intrinsics at this stage's stride, source first.
             ref_from_source: [B, N, 4, 4].
-            hypotheses: [K] depths, far to near.
+            hypotheses: [D] depths, far to near.
         Returns:
             [B, C, h, w] fused depth-encoder feature.
         """
@@ -112,22 +113,22 @@ class EpipolarAttention(nn.Module):
             (height, width),
             (height, width),
         )
-        sampled = sample_references(keys, grid)  # [B, N, c, K, h, w]
-        logits = (query.unsqueeze(1).unsqueeze(3) * sampled).sum(2) * self.scale  # [B, N, K, h, w]
+        sampled = sample_references(keys, grid)  # [B, N, c, D, h, w]
+        logits = (query.unsqueeze(1).unsqueeze(3) * sampled).sum(2) * self.scale  # [B, N, D, h, w]
         weights = logits.softmax(dim=2)
 
         # value(k) = depth_code[k] * mask_code[outside(k)]: split the weights by mask row
         # and contract over hypotheses with one matmul each. The sum over views is taken as
-        # trained_references x the mean, so N references weigh what the trained count did.
+        # (trained_views - 1) x the mean, so N references weigh what the trained count did.
         outside_weights = weights * outside.to(weights.dtype)
         inside_weights = weights - outside_weights
-        code = self.depth_code.weight  # [K, c]
+        code = self.depth_code.weight  # [D, c]
         inside = (inside_weights.permute(0, 1, 3, 4, 2) @ code).mean(1)  # [B, h, w, c]
         outside_part = (outside_weights.permute(0, 1, 3, 4, 2) @ code).mean(1)
         attended = (
             inside * self.mask_code.weight[INSIDE] + outside_part * self.mask_code.weight[OUTSIDE]
         )
-        attended = attended.permute(0, 3, 1, 2) * self.trained_references  # [B, c, h, w]
+        attended = attended.permute(0, 3, 1, 2) * (self.trained_views - 1)  # [B, c, h, w]
 
         fused = self.value_out(attended) + self.matching_out(source_feature)
         return encoder_feature + self.encoder_out(encoder_feature) + fused

@@ -2,6 +2,8 @@
 
 from dataclasses import dataclass, replace
 
+from mvs2d_contract.onnx_io import DEPTH_UNITS
+
 DEPTH_CODES: tuple[str, ...] = ("learned", "cosine", "linear", "uniform")
 ATTENTION_CANDIDATES: tuple[str, ...] = ("layer2", "layer3", "layer4")
 
@@ -10,15 +12,15 @@ ATTENTION_CANDIDATES: tuple[str, ...] = ("layer2", "layer3", "layer4")
 class MVS2DConfig:
     """What shapes an MVS2D network.
 
-    Depths (``min_depth``, ``max_depth``) are in the units of the training data: metres for
-    ScanNet and DeMoN, millimetres for DTU.
+    Depths (``min_depth``, ``max_depth``, the poses' translations) are in ``depth_unit``, that
+    of the training data: metres for ScanNet and DeMoN, millimetres for DTU.
     """
 
     variant: str
     attention_layers: tuple[str, ...]
     """ResNet-18 stages whose depth-encoder output is fused with epipolar attention."""
     num_hypotheses: int
-    """K, the depth hypotheses sampled along each epipolar line (uniform in inverse depth)."""
+    """D, the depth hypotheses sampled along each epipolar line (uniform in inverse depth)."""
     min_depth: float
     max_depth: float
     trained_views: int
@@ -35,6 +37,8 @@ class MVS2DConfig:
     """Half-width, in anchors, of the window whose probability mass is the confidence."""
     training_resolution: tuple[int, int] = (480, 640)
     """(height, width) the variant was trained at."""
+    depth_unit: str = "m"
+    """Unit of depths and translations: a key of ``mvs2d_contract.onnx_io.DEPTH_UNITS``."""
 
     def __post_init__(self) -> None:
         if self.depth_code not in DEPTH_CODES:
@@ -45,6 +49,10 @@ class MVS2DConfig:
         if not 0 < self.min_depth < self.max_depth:
             raise ValueError(
                 f"need 0 < min_depth < max_depth, got {self.min_depth}, {self.max_depth}"
+            )
+        if self.depth_unit not in DEPTH_UNITS:
+            raise ValueError(
+                f"depth_unit must be one of {list(DEPTH_UNITS)}, got {self.depth_unit!r}"
             )
         if self.trained_views < 2 and self.attention_layers:
             raise ValueError("a multi-view variant needs trained_views >= 2")
@@ -75,6 +83,7 @@ VARIANTS: dict[str, MVS2DConfig] = {
         trained_views=5,
         confidence_head=True,
         training_resolution=(1152, 1536),
+        depth_unit="mm",
     ),
     "mono": replace(_SCANNET, variant="mono", attention_layers=()),
 }

@@ -18,14 +18,14 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from model_export.batching import network_inputs
 from model_export.checkpoint import load_checkpoint
 from model_export.data.synthetic import SyntheticDataset
+from model_export.inputs import network_inputs
 from model_export.metrics import METRIC_NAMES, depth_metrics, mean_metrics
 from model_export.mvs2d import MVS2D, inverse_depth_range
 from model_export.official import load_official_checkpoint
 from model_export.plane_sweep import plane_sweep_depth
-from mvs2d_contract import scale_intrinsics, to_world_to_camera
+from mvs2d_contract import POSE_CONVENTIONS, scale_intrinsics, to_world_to_camera
 
 
 @dataclass
@@ -174,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--pose-convention",
         default="world_to_camera",
-        choices=["world_to_camera", "camera_to_world"],
+        choices=POSE_CONVENTIONS,
     )
     parser.add_argument(
         "--size",

@@ -22,7 +22,7 @@ from model_export.checkpoint import CheckpointError, load_checkpoint, read_check
 from model_export.config import VARIANTS
 from model_export.mvs2d import MVS2D
 from model_export.official import load_official_checkpoint
-from mvs2d_contract.onnx_io import INPUTS, ModelMetadata
+from mvs2d_contract.onnx_io import DEPTH_UNITS, INPUTS, ModelMetadata, output_names
 
 OPSET = 17
 VERIFY_CASES: tuple[tuple[int, int, int], ...] = (
@@ -59,16 +59,7 @@ class _Exported(nn.Module):
         ref_from_source: torch.Tensor,
     ) -> tuple[torch.Tensor, ...]:
         out = self.model(source, references, intrinsics, ref_from_source)
-        names = output_names(self.model)
-        return tuple(out[name] for name in names)
-
-
-def output_names(model: MVS2D) -> tuple[str, ...]:
-    return (
-        ("depth", "confidence", "uncertainty")
-        if model.config.confidence_head
-        else ("depth", "confidence")
-    )
+        return tuple(out[name] for name in output_names(self.model.config.confidence_head))
 
 
 def model_metadata(model: MVS2D, training_data: str, weights: str) -> ModelMetadata:
@@ -78,13 +69,13 @@ def model_metadata(model: MVS2D, training_data: str, weights: str) -> ModelMetad
         attention_layers=c.attention_layers,
         min_depth=c.min_depth,
         max_depth=c.max_depth,
-        depth_unit="mm" if c.variant == "dtu" else "m",
+        depth_unit=c.depth_unit,
         num_hypotheses=c.num_hypotheses,
         trained_views=c.trained_views,
         training_resolution=c.training_resolution,
         training_data=training_data,
         weights=weights,
-        outputs=output_names(model),
+        outputs=output_names(c.confidence_head),
     )
 
 
@@ -145,7 +136,7 @@ def export_onnx(
     The tracer leaves modules in its own state, so a copy is traced and ``model`` is untouched.
     """
     model = copy.deepcopy(model).float().eval()
-    names = output_names(model)
+    names = output_names(model.config.confidence_head)
     example = tuple(torch.from_numpy(x) for x in random_inputs(2, 64, 96, seed=0))
     axes = {
         "source": {0: "batch", 2: "height", 3: "width"},
@@ -197,9 +188,9 @@ def verify_onnx(model: MVS2D, path: Path, threads: int = 0) -> float:
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-    names = output_names(model)
+    names = output_names(model.config.confidence_head)
     graph_inputs = [i.name for i in session.get_inputs()]
-    unit = 1000.0 if model.config.variant == "dtu" else 1.0
+    unit = DEPTH_UNITS[model.config.depth_unit]
     span = model.config.max_depth - model.config.min_depth
     worst = 0.0
     for seed, (references, height, width) in enumerate(VERIFY_CASES):
@@ -209,8 +200,8 @@ def verify_onnx(model: MVS2D, path: Path, threads: int = 0) -> float:
         with torch.inference_mode():
             theirs = model(*(torch.from_numpy(x) for x in inputs))
         for name, value in zip(names, ours, strict=True):
-            error = np.abs(value - theirs[name].numpy())
             case = f"N={references} {height}x{width} {name}"
+            error = _difference(value, theirs[name].numpy(), case)
             print(f"verify {case}: max |onnxruntime - torch| = {error.max():.3g}")
             if name != "confidence":
                 worst = max(worst, float(error.max()) / span)
@@ -228,6 +219,16 @@ def verify_onnx(model: MVS2D, path: Path, threads: int = 0) -> float:
             f"(tolerance {VERIFY_TOLERANCE}): the export is wrong"
         )
     return worst
+
+
+def _difference(ours: np.ndarray, theirs: np.ndarray, case: str) -> np.ndarray:
+    """|ours - theirs|, 0 where both hold the same infinity; raises where either holds NaN or
+    only one is infinite (a difference that no tolerance can judge)."""
+    same_infinity = np.isinf(ours) & (ours == theirs)
+    error = np.where(same_infinity, 0.0, np.abs(ours - np.where(same_infinity, 0.0, theirs)))
+    if not np.isfinite(error).all():
+        raise RuntimeError(f"{case}: onnxruntime and torch disagree on NaN or Inf values")
+    return error
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -32,7 +32,7 @@ class MVS2D(nn.Module):
     Submodules: ``feature_extractor`` (ResNet-18 cut after the last attention stage, run on every
     view), ``depth_encoder`` (ResNet-18 on the source), ``attention`` (one
     :class:`EpipolarAttention` per fused stage), ``decoder``, ``unet``, ``depth_regressor`` and
-    ``refine``. Buffers: ``depth_hypotheses`` [K] and ``depth_anchors`` [A], far to near.
+    ``refine``. Buffers: ``depth_hypotheses`` [D] and ``depth_anchors`` [A], far to near.
     """
 
     def __init__(self, config: MVS2DConfig) -> None:
@@ -48,7 +48,7 @@ class MVS2D(nn.Module):
                     config.num_hypotheses,
                     config.depth_code,
                     config.attention_reduction,
-                    trained_references=config.trained_views - 1,
+                    trained_views=config.trained_views,
                 )
                 for name in layers
             }

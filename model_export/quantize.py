@@ -13,8 +13,8 @@ import onnx
 from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
-from model_export.batching import network_inputs
 from model_export.data.synthetic import SyntheticDataset
+from model_export.inputs import network_inputs
 from mvs2d_contract.onnx_io import INPUTS
 
 CALIBRATION_SEED_OFFSET = 800_000_000

@@ -7,7 +7,7 @@ Conventions (see docs/geometry.md):
 - the network consumes ``ref_from_source[i] = E_i @ inv(E_0)`` (E = world_to_camera), float64.
 """
 
-from mvs2d_contract.errors import GeometryError, InputError
+from mvs2d_contract.errors import ContractError, GeometryError, InputError
 from mvs2d_contract.intrinsics import (
     as_per_view_intrinsics,
     scale_intrinsics,
@@ -25,6 +25,7 @@ from mvs2d_contract.poses import (
 __all__ = [
     "AXES",
     "POSE_CONVENTIONS",
+    "ContractError",
     "GeometryError",
     "InputError",
     "as_per_view_intrinsics",

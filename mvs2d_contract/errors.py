@@ -18,3 +18,7 @@ class InputError(ValueError):
 
 class GeometryError(InputError):
     """Invalid cameras: intrinsics, poses or their conventions."""
+
+
+class ContractError(ValueError):
+    """A model file that does not follow the ONNX contract; the message names what is wrong."""

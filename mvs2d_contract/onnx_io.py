@@ -15,6 +15,8 @@ attention layers (the ``mono`` ablation) ignores the cameras and references, and
 import json
 from dataclasses import asdict, dataclass
 
+from mvs2d_contract.errors import ContractError
+
 FORMAT_VERSION = "1"
 SIZE_MULTIPLE = 32
 INPUTS: dict[str, int] = {"source": 4, "references": 5, "intrinsics": 4, "ref_from_source": 4}
@@ -34,8 +36,10 @@ OUTPUT_MEANINGS: dict[str, str] = {
 }
 
 
-class ContractError(ValueError):
-    """A model file that does not follow the contract; the message names what is wrong."""
+def output_names(has_uncertainty: bool) -> tuple[str, ...]:
+    """The graph's outputs in order: the required ones, then ``uncertainty`` for models with the
+    confidence head."""
+    return REQUIRED_OUTPUTS + (OPTIONAL_OUTPUTS if has_uncertainty else ())
 
 
 @dataclass(frozen=True)

@@ -6,7 +6,7 @@ inverse. Camera axes are OpenCV's (x right, y down, z forward); OpenGL axes (x r
 back: ARKit, Blender, NeRF) are converted by flipping y and z of the camera frame.
 """
 
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 
@@ -14,8 +14,8 @@ from mvs2d_contract.errors import GeometryError
 
 PoseConvention = Literal["world_to_camera", "camera_to_world"]
 Axes = Literal["opencv", "opengl"]
-POSE_CONVENTIONS: tuple[str, ...] = ("world_to_camera", "camera_to_world")
-AXES: tuple[str, ...] = ("opencv", "opengl")
+POSE_CONVENTIONS: tuple[str, ...] = get_args(PoseConvention)
+AXES: tuple[str, ...] = get_args(Axes)
 
 _FIELD = "poses"
 _ORTHONORMAL_TOL = 1e-3

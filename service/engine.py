@@ -11,7 +11,6 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import onnxruntime as ort
@@ -23,18 +22,15 @@ from onnxruntime.capi.onnxruntime_pybind11_state import (
 )
 
 from mvs2d_contract import (
+    ContractError,
     InputError,
     as_per_view_intrinsics,
     ref_from_source,
     to_world_to_camera,
     validate_intrinsics,
 )
-from mvs2d_contract.onnx_io import (
-    DEPTH_UNITS,
-    ContractError,
-    ModelMetadata,
-    check_signature,
-)
+from mvs2d_contract.onnx_io import DEPTH_UNITS, ModelMetadata, check_signature
+from mvs2d_contract.poses import Axes, PoseConvention
 from service.preprocess import (
     as_float_rgb,
     check_working_resolution,
@@ -89,9 +85,10 @@ class PreparedInput:
 
 
 @dataclass
-class DepthResult:
-    """Depth (caller units), confidence in [0, 1] and, where the model has it, uncertainty
-    (caller units), each [h, w] float32 at the source image's size."""
+class DepthMaps:
+    """What the engine answers for one request: depth (caller units), confidence in [0, 1]
+    and, where the model has it, uncertainty (caller units), each [h, w] float32 at the source
+    image's size."""
 
     depth: np.ndarray
     confidence: np.ndarray
@@ -164,8 +161,8 @@ class DepthEngine:
         references: list[np.ndarray],
         intrinsics: np.ndarray,
         poses: np.ndarray,
-        pose_convention: str,
-        axes: str = "opencv",
+        pose_convention: PoseConvention,
+        axes: Axes = "opencv",
         unit_scale: float = 1.0,
         working_resolution: tuple[int, int] | None = None,
     ) -> PreparedInput:
@@ -248,13 +245,13 @@ class DepthEngine:
             for i in range(len(batch))
         ]
 
-    def finish(self, item: PreparedInput, outputs: dict[str, np.ndarray]) -> DepthResult:
+    def finish(self, item: PreparedInput, outputs: dict[str, np.ndarray]) -> DepthMaps:
         """Back to the source size and the caller's units."""
         started = time.perf_counter()
         mode = self.options.output_interpolation
         resize = lambda name: resize_output(outputs[name], item.source_size, mode)  # noqa: E731
         uncertainty = resize("uncertainty") * item.depth_scale if "uncertainty" in outputs else None
-        result = DepthResult(
+        result = DepthMaps(
             depth=(resize("depth") * item.depth_scale).astype(np.float32),
             confidence=resize("confidence").astype(np.float32),
             uncertainty=None if uncertainty is None else uncertainty.astype(np.float32),
@@ -264,9 +261,28 @@ class DepthEngine:
         result.timings["postprocess"] = time.perf_counter() - started
         return result
 
-    def estimate(self, *args: Any, **kwargs: Any) -> DepthResult:
+    def estimate(
+        self,
+        source: np.ndarray,
+        references: list[np.ndarray],
+        intrinsics: np.ndarray,
+        poses: np.ndarray,
+        pose_convention: PoseConvention,
+        axes: Axes = "opencv",
+        unit_scale: float = 1.0,
+        working_resolution: tuple[int, int] | None = None,
+    ) -> DepthMaps:
         """Depth of one request: :meth:`prepare` (same arguments), :meth:`infer`, :meth:`finish`."""
-        item = self.prepare(*args, **kwargs)
+        item = self.prepare(
+            source,
+            references,
+            intrinsics,
+            poses,
+            pose_convention,
+            axes,
+            unit_scale,
+            working_resolution,
+        )
         return self.finish(item, self.infer([item])[0])
 
 

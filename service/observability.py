@@ -42,6 +42,13 @@ class Metrics:
             buckets=(1, 2, 3, 4, 6, 8, 12, 16),
             registry=self.registry,
         )
+        self.dropped = Counter(
+            "mvs2d_dropped_requests",
+            "Requests never inferred because their caller stopped waiting, by reason: timeout, "
+            "disconnected (the client hung up) or cancelled (the server is stopping)",
+            ["reason"],
+            registry=self.registry,
+        )
         self.queue_depth = Gauge(
             "mvs2d_queue_depth", "Requests waiting for inference", registry=self.registry
         )

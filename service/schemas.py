@@ -4,6 +4,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from mvs2d_contract.poses import Axes, PoseConvention
+
 Matrix3 = list[list[float]]
 Matrix4 = list[list[float]]
 OutputFormat = Literal["npz", "json", "png"]
@@ -20,11 +22,11 @@ class DepthOptions(BaseModel):
         "pixels of each image as sent; origin at the centre of the top-left pixel."
     )
     poses: list[Matrix4] = Field(description="One 4x4 rigid transform per view, source first.")
-    pose_convention: Literal["world_to_camera", "camera_to_world"] = Field(
+    pose_convention: PoseConvention = Field(
         description="Which transform the poses are: extrinsics (COLMAP) or camera-to-world "
         "(ScanNet, TUM, most SLAM). Required: nothing guesses it."
     )
-    axes: Literal["opencv", "opengl"] = Field(
+    axes: Axes = Field(
         "opencv",
         description="Camera axes: opencv (x right, y down, z forward) or opengl (y up, z back).",
     )

@@ -1,16 +1,32 @@
-"""Access to ../shared/fixtures: the official release's layouts, golden outputs and real frames."""
+"""Test data: the sample scene the project ships (``examples/room``), deterministic weights, and
+the external fixtures (the original release's layouts and goldens, real ScanNet frames).
+
+The external fixtures live outside the repository, at ``$MVS2D_SHARED`` (default: a ``shared``
+folder beside the clone). Tests that need them carry :data:`needs_shared` and skip, saying why,
+where they are absent; everything else runs on data the project makes or ships.
+"""
 
 import json
 import os
 from functools import cache
 from pathlib import Path
 
+import cv2
 import numpy as np
+import pytest
 import torch
 
-SHARED = Path(os.environ.get("MVS2D_SHARED", Path(__file__).resolve().parents[2] / "shared"))
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("MVS2D_SHARED", ROOT.parent / "shared"))
 OFFICIAL = SHARED / "fixtures" / "official"
 SCANNET = SHARED / "fixtures" / "scannet_scene0708_00"
+EXAMPLE = ROOT / "examples" / "room"
+
+needs_shared = pytest.mark.skipif(
+    not (OFFICIAL.is_dir() and SCANNET.is_dir()),
+    reason=f"needs the original release's goldens and the real ScanNet frames, not at {SHARED} "
+    "(set MVS2D_SHARED to the folder that holds fixtures/)",
+)
 
 GOLDEN_FILES = {
     "golden_scannet.npz": "scannet",
@@ -43,26 +59,54 @@ def deterministic_official_state_dict(variant: str, gain: float = 2.2, quad: flo
     """
     entries = layouts()[variant]["state_dict"]
     options = layouts()[variant]["options"]
+    hypotheses = 1.0 / np.linspace(
+        1 / options["max_depth"], 1 / options["min_depth"], options["nlabel"]
+    )
+    anchors = 1.0 / np.linspace(
+        1 / options["max_depth"], 1 / options["min_depth"], options["num_depth_regressor_anchor"]
+    )
+    fixed = {"depth_values": hypotheses, "depth_expectation_anchor": anchors}
+    entries = [(name, shape, dtype) for name, shape, dtype, _kind in entries]
+    return _formula_state_dict(entries, fixed, gain, quad)
+
+
+def deterministic_model(variant: str, gain: float = 2.2) -> "MVS2D":  # noqa: F821
+    """Our network of ``variant`` with the fixture's weight formula applied to our own parameter
+    names (so it needs no external fixture), in eval mode. Its depth hypotheses and anchors are
+    the network's own."""
+    from model_export.config import get_config
+    from model_export.mvs2d import MVS2D
+
+    model = MVS2D(get_config(variant))
+    own = model.state_dict()
+    fixed = {name: own[name].double().numpy() for name in ("depth_hypotheses", "depth_anchors")}
+    entries = [
+        (name, list(t.shape), str(t.dtype).removeprefix("torch.")) for name, t in own.items()
+    ]
+    model.load_state_dict(_formula_state_dict(entries, fixed, gain, quad=1.0))
+    return model.eval()
+
+
+def _formula_state_dict(
+    entries: list[tuple[str, list[int], str]],
+    fixed: dict[str, np.ndarray],
+    gain: float,
+    quad: float,
+) -> dict[str, torch.Tensor]:
+    """Deterministic weights for (name, shape, numpy dtype) entries: a sine of the element index
+    and the name's sorted position, scaled per kind of tensor; ``fixed`` names take given values."""
     names = sorted(name for name, *_ in entries)
     position = {name: index for index, name in enumerate(names)}
     state = {}
-    for name, shape, dtype, _kind in entries:
+    for name, shape, dtype in entries:
         n = int(np.prod(shape)) if shape else 1
         ii = np.arange(n, dtype=np.int64)
         i = ii.astype(np.float64)
         base = np.sin(1.3 * i + 0.7 * position[name] + quad * ((ii * ii) % 8191).astype(np.float64))
         if name.endswith("num_batches_tracked"):
             value = np.zeros(n, dtype=np.int64)
-        elif name == "depth_values":
-            value = 1.0 / np.linspace(
-                1 / options["max_depth"], 1 / options["min_depth"], options["nlabel"]
-            )
-        elif name == "depth_expectation_anchor":
-            value = 1.0 / np.linspace(
-                1 / options["max_depth"],
-                1 / options["min_depth"],
-                options["num_depth_regressor_anchor"],
-            )
+        elif name in fixed:
+            value = fixed[name]
         elif name.endswith("running_mean"):
             value = 0.05 * base
         elif name.endswith("running_var"):
@@ -111,5 +155,24 @@ def scannet_frames(frame_ids: tuple[int, ...] = (2, 3, 4)) -> dict[str, np.ndarr
         "images": np.stack(images),
         "poses": np.stack(poses),
         "K": np.loadtxt(SCANNET / "intrinsics.txt"),
+        "depth": depth_mm.astype(np.float64) / 1000.0,
+    }
+
+
+def example_views(frame_ids: tuple[int, ...] = (0, 1, 2)) -> dict[str, np.ndarray]:
+    """The shipped sample scene: ``images`` [V, 480, 640, 3] uint8 RGB, ``jpegs`` (the files'
+    bytes), ``poses`` [V, 4, 4] camera-to-world (as its files store them), ``K`` [3, 3],
+    ``depth`` [480, 640] metres of the first frame (0 = no depth)."""
+    jpegs = [(EXAMPLE / "rgb" / f"{i:06d}.jpg").read_bytes() for i in frame_ids]
+    images = [
+        cv2.cvtColor(cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        for b in jpegs
+    ]
+    depth_mm = cv2.imread(str(EXAMPLE / "depth" / f"{frame_ids[0]:06d}.png"), cv2.IMREAD_UNCHANGED)
+    return {
+        "images": np.stack(images),
+        "jpegs": jpegs,
+        "poses": np.stack([np.loadtxt(EXAMPLE / "pose" / f"{i:06d}.txt") for i in frame_ids]),
+        "K": np.loadtxt(EXAMPLE / "intrinsics.txt"),
         "depth": depth_mm.astype(np.float64) / 1000.0,
     }

@@ -7,7 +7,9 @@ import torch
 
 from model_export import CheckpointError, load_official_checkpoint
 
-from fixtures import deterministic_official_state_dict
+from fixtures import deterministic_official_state_dict, needs_shared
+
+pytestmark = needs_shared
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +31,10 @@ def test_a_good_file_loads(saved: Path) -> None:
 def test_a_data_parallel_prefix_is_unwrapped(tmp_path: Path, good_state: dict) -> None:
     path = tmp_path / "dp.pth"
     torch.save({"state_dict": {f"module.{k}": v for k, v in good_state.items()}}, path)
-    assert load_official_checkpoint(path, "scannet") is not None
+    unwrapped = load_official_checkpoint(path, "scannet").state_dict()
+    direct = load_official_checkpoint(good_state, "scannet").state_dict()
+    assert unwrapped.keys() == direct.keys()
+    assert all(torch.equal(unwrapped[name], direct[name]) for name in direct)
 
 
 def test_truncated_file(saved: Path) -> None:

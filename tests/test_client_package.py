@@ -6,12 +6,11 @@ import sys
 import venv
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from service.engine import DepthEngine, EngineOptions
 
-from fixtures import SCANNET, SHARED, scannet_frames
+from fixtures import example_views
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -19,13 +18,10 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_client_alone(tmp_path: Path, exported_models) -> None:
     model = exported_models("scannet")
     engine = DepthEngine(model, EngineOptions(intra_op_threads=2))
-    images = [
-        cv2.cvtColor(cv2.imread(str(SCANNET / "rgb" / f"{i:06d}.jpg")), cv2.COLOR_BGR2RGB)
-        for i in (2, 3, 4)
-    ]
-    f = scannet_frames()
+    f = example_views()
+    images = list(f["images"])
     expected = engine.estimate(
-        images[0], images[1:], f["K"], f["poses"], "world_to_camera", working_resolution=(96, 128)
+        images[0], images[1:], f["K"], f["poses"], "camera_to_world", working_resolution=(96, 128)
     )
     np.savez(tmp_path / "expected.npz", depth=expected.depth, confidence=expected.confidence)
 
@@ -57,7 +53,6 @@ def test_client_alone(tmp_path: Path, exported_models) -> None:
         MVS2D_SERVER_PYTHON=sys.executable,
         MVS2D_TEST_MODEL=str(model),
         MVS2D_EXPECTED_DEPTH=str(tmp_path / "expected.npz"),
-        MVS2D_SHARED=str(SHARED),
     )
     env.pop("PYTHONPATH", None)
     done = subprocess.run(

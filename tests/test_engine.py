@@ -1,4 +1,4 @@
-"""The onnxruntime engine on real frames: conventions, any image size, no torch needed."""
+"""The onnxruntime engine on the sample scene: conventions, any image size, no torch needed."""
 
 import os
 import subprocess
@@ -9,11 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mvs2d_contract import InputError, invert_rigid
-from mvs2d_contract.onnx_io import ContractError
+from mvs2d_contract import ContractError, InputError, invert_rigid
 from service.engine import DepthEngine, EngineOptions
 
-from fixtures import golden, scannet_frames, sensitivity
+from fixtures import example_views, golden, needs_shared, sensitivity
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -25,7 +24,9 @@ def engine(exported_models) -> DepthEngine:
 
 @pytest.fixture(scope="module")
 def frames() -> dict:
-    return scannet_frames()
+    """The sample scene with world-to-camera poses (its files store camera-to-world)."""
+    f = example_views()
+    return {"images": f["images"], "K": f["K"], "poses": invert_rigid(f["poses"])}
 
 
 def run(engine: DepthEngine, frames: dict, poses: np.ndarray, convention: str, **kwargs):
@@ -33,9 +34,10 @@ def run(engine: DepthEngine, frames: dict, poses: np.ndarray, convention: str, *
     return engine.estimate(images[0], list(images[1:]), frames["K"], poses, convention, **kwargs)
 
 
-def test_the_engine_reproduces_the_golden(exported_models) -> None:
+@needs_shared
+def test_the_engine_reproduces_the_golden(official_models) -> None:
     g = golden("golden_scannet.npz")
-    engine = DepthEngine(exported_models("scannet"), EngineOptions(warmup=False))
+    engine = DepthEngine(official_models("scannet"), EngineOptions(warmup=False))
     images = g["images"]
     result = engine.estimate(
         images[0],

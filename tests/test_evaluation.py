@@ -8,11 +8,11 @@ import numpy as np
 from model_export.checkpoint import save_checkpoint
 from model_export.evaluation import main as eval_main
 from model_export.evaluation import scannet_folder
-from model_export.official import load_official_checkpoint
 
-from fixtures import SCANNET, deterministic_official_state_dict
+from fixtures import EXAMPLE, SCANNET, deterministic_model, needs_shared
 
 
+@needs_shared
 def test_scannet_reader() -> None:
     (sample,) = scannet_folder(SCANNET, 2, [3, 4])
     assert (
@@ -28,14 +28,14 @@ def test_scannet_reader() -> None:
 
 
 def test_eval_table_and_json(tmp_path: Path, capsys) -> None:
-    model = load_official_checkpoint(deterministic_official_state_dict("scannet"), "scannet")
-    save_checkpoint(model, tmp_path / "m.safetensors")
+    save_checkpoint(deterministic_model("scannet"), tmp_path / "m.safetensors")
     out = tmp_path / "results.json"
     args = ["--checkpoint", f"deterministic={tmp_path / 'm.safetensors'}", "--plane-sweep"]
-    args += ["--scannet", str(SCANNET), "--size", "96", "128", "--json", str(out)]
+    args += ["--scannet", str(EXAMPLE), "--frames", "0", "1", "2"]
+    args += ["--pose-convention", "camera_to_world", "--size", "96", "128", "--json", str(out)]
     assert eval_main(args) == 0
     table = capsys.readouterr().out
-    assert "| deterministic | scannet_scene0708_00 |" in table and "| plane-sweep NCC |" in table
+    assert "| deterministic | room |" in table and "| plane-sweep NCC |" in table
     rows = json.loads(out.read_text())
     assert [r["method"] for r in rows] == ["deterministic", "plane-sweep NCC"]
     # the plane sweep finds real structure: far better than its worst case, and better than

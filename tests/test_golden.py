@@ -11,8 +11,11 @@ from fixtures import (
     deterministic_official_state_dict,
     golden,
     golden_inputs,
+    needs_shared,
     sensitivity,
 )
+
+pytestmark = needs_shared
 
 TOLERANCE_X_NOISE = 50
 
@@ -48,7 +51,7 @@ def test_one_reference_uses_view_count_rescaling() -> None:
     model = load_official_checkpoint(deterministic_official_state_dict("scannet"), "scannet")
     with torch.inference_mode():
         rescaled = model(*golden_inputs(g))["depth"][0, 0].numpy()
-        model.attention["layer2"].trained_references = 1
+        model.attention["layer2"].trained_views = 2
         plain = model(*golden_inputs(g))["depth"][0, 0].numpy()
     assert np.abs(rescaled - g["depth"]).max() < 2e-3
     assert np.abs(plain - g["depth"]).max() > 0.1

@@ -11,11 +11,10 @@ from model_export import (
     CheckpointError,
     build_model,
     load_checkpoint,
-    load_official_checkpoint,
 )
 from model_export.checkpoint import read_checkpoint_metadata, save_checkpoint
 
-from fixtures import deterministic_official_state_dict
+from fixtures import deterministic_model
 from scenes import random_scene
 
 
@@ -69,7 +68,7 @@ def test_confidence_is_high_for_a_peaked_distribution() -> None:
 
 
 def test_our_checkpoint_round_trip(tmp_path: Path) -> None:
-    model = load_official_checkpoint(deterministic_official_state_dict("dtu"), "dtu")
+    model = deterministic_model("dtu")
     scene = random_scene(64, 64, 4)
     scene[3][..., :3, 3] *= 1000  # DTU works in millimetres
     save_checkpoint(model, tmp_path / "fp32.safetensors")

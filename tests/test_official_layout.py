@@ -6,7 +6,9 @@ import torch
 from model_export import MVS2D, get_config, load_official_checkpoint
 from model_export.official import convert_official_state_dict, official_module_keys
 
-from fixtures import deterministic_official_state_dict, layouts
+from fixtures import deterministic_official_state_dict, layouts, needs_shared
+
+pytestmark = needs_shared
 
 VARIANTS = [name for name in layouts() if not name.startswith("_")]
 

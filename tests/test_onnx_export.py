@@ -10,16 +10,19 @@ import pytest
 import torch
 from test_golden import TOLERANCE_X_NOISE
 
-from model_export import load_official_checkpoint
+from model_export.checkpoint import save_checkpoint
 from model_export.export import main as export_main
 from model_export.export import random_inputs, verify_onnx
-from mvs2d_contract.onnx_io import INPUTS, ContractError, ModelMetadata
+from mvs2d_contract import ContractError
+from mvs2d_contract.onnx_io import INPUTS, ModelMetadata
 
 from fixtures import (
     GOLDEN_FILES,
+    deterministic_model,
     deterministic_official_state_dict,
     golden,
     golden_inputs,
+    needs_shared,
     sensitivity,
 )
 
@@ -28,14 +31,15 @@ def session(path: Path) -> ort.InferenceSession:
     return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
 
 
+@needs_shared
 @pytest.mark.parametrize(
     "name", ["golden_scannet.npz", "golden_scannet_1ref.npz", "golden_robust.npz", "golden_dtu.npz"]
 )
-def test_onnxruntime_matches_the_goldens(name: str, exported_models) -> None:
+def test_onnxruntime_matches_the_goldens(name: str, official_models) -> None:
     variant = GOLDEN_FILES[name]
     g, noise = golden(name), sensitivity()[name]
     feed = {k: v.numpy() for k, v in zip(INPUTS, golden_inputs(g), strict=True)}
-    s = session(exported_models(variant))
+    s = session(official_models(variant))
     outputs = dict(zip([o.name for o in s.get_outputs()], s.run(None, feed), strict=True))
     assert (
         np.abs(outputs["depth"][0, 0] - g["depth"]).max()
@@ -50,7 +54,7 @@ def test_onnxruntime_matches_the_goldens(name: str, exported_models) -> None:
 
 
 def test_one_file_serves_any_view_count_and_size(exported_models) -> None:
-    model = load_official_checkpoint(deterministic_official_state_dict("scannet"), "scannet")
+    model = deterministic_model("scannet")
     s = session(exported_models("scannet"))
     for references, height, width in [
         (1, 96, 128),
@@ -114,7 +118,7 @@ def test_metadata_is_validated() -> None:
 
 
 def test_verification_catches_a_wrong_graph(tmp_path: Path, exported_models) -> None:
-    other = load_official_checkpoint(deterministic_official_state_dict("scannet"), "scannet")
+    other = deterministic_model("scannet")
     with torch.no_grad():
         other.refine.out.bias += 1.0  # the file no longer computes this model
     with pytest.raises(RuntimeError, match="the export is wrong"):
@@ -123,12 +127,13 @@ def test_verification_catches_a_wrong_graph(tmp_path: Path, exported_models) -> 
 
 def test_verification_catches_a_wrong_confidence(exported_models) -> None:
     """Confidence is checked pixel by pixel: a graph with another window fails."""
-    other = load_official_checkpoint(deterministic_official_state_dict("scannet"), "scannet")
+    other = deterministic_model("scannet")
     other.config = replace(other.config, confidence_window=4)
     with pytest.raises(RuntimeError, match="confidence differs by more than 0.001 on"):
         verify_onnx(other, exported_models("scannet"))
 
 
+@needs_shared
 def test_export_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     checkpoint = tmp_path / "model.pth"
     torch.save(deterministic_official_state_dict("scannet"), checkpoint)
@@ -143,6 +148,22 @@ def test_export_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
         {p.key: p.value for p in onnx.load(str(out)).metadata_props}
     )
     assert metadata.weights == "original MVS2D release checkpoint model.pth"
+
+
+def test_export_command_on_our_checkpoint(tmp_path: Path, capsys) -> None:
+    checkpoint = tmp_path / "ours.safetensors"
+    save_checkpoint(deterministic_model("dtu", gain=1.5), checkpoint, extra={"weights": "formula"})
+    out = tmp_path / "m.onnx"
+    assert export_main(["--checkpoint", str(checkpoint), "--out", str(out)]) == 0
+    assert "verify N=2 128x96 uncertainty" in capsys.readouterr().out
+    metadata = ModelMetadata.from_props(
+        {p.key: p.value for p in onnx.load(str(out)).metadata_props}
+    )
+    assert (metadata.weights, metadata.depth_unit, metadata.outputs) == (
+        "formula",
+        "mm",
+        ("depth", "confidence", "uncertainty"),
+    )
 
 
 def test_the_bundled_model_is_the_export_of_the_bundled_checkpoint() -> None:

@@ -7,7 +7,9 @@ import torch
 from model_export.epipolar import project_to_references, sample_references
 from mvs2d_contract import ref_from_source, to_world_to_camera
 
-from fixtures import scannet_frames
+from fixtures import needs_shared, scannet_frames
+
+pytestmark = needs_shared
 
 
 def photometric_error(frames: dict, convention: str, depth: np.ndarray) -> np.ndarray:

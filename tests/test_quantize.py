@@ -8,7 +8,7 @@ import onnx
 from model_export.quantize import quantize_int8
 from service.engine import DepthEngine, EngineOptions
 
-from fixtures import scannet_frames
+from fixtures import example_views
 
 
 def test_int8_twin(tmp_path: Path, exported_models) -> None:
@@ -21,14 +21,14 @@ def test_int8_twin(tmp_path: Path, exported_models) -> None:
     assert len(int8_weights) > 50  # every convolution's weights are stored as int8
     engine = DepthEngine(out, EngineOptions(warmup=False))
     assert "int8 QDQ" in engine.metadata.weights and engine.metadata.variant == "scannet"
-    f = scannet_frames()
+    f = example_views()
     images = f["images"]
     result = engine.estimate(
         images[0],
         list(images[1:]),
         f["K"],
         f["poses"],
-        "world_to_camera",
+        "camera_to_world",
         working_resolution=(96, 128),
     )
     assert result.depth.shape == (480, 640) and np.isfinite(result.depth).all()

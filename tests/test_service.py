@@ -4,6 +4,7 @@ import base64
 import io
 import json
 import signal
+import socket
 import struct
 import threading
 import time
@@ -18,21 +19,19 @@ from live_server import running_server
 
 from service.engine import DepthEngine, EngineOptions
 
-from fixtures import SCANNET, scannet_frames
-
-FRAMES = (2, 3, 4)
+from fixtures import example_views
 
 
 def jpeg_bytes() -> list[bytes]:
-    return [(SCANNET / "rgb" / f"{i:06d}.jpg").read_bytes() for i in FRAMES]
+    return example_views()["jpegs"]
 
 
 def metadata(**overrides) -> dict:
-    f = scannet_frames()
+    f = example_views()
     base = {
         "intrinsics": f["K"].tolist(),
         "poses": f["poses"].tolist(),
-        "pose_convention": "world_to_camera",
+        "pose_convention": "camera_to_world",
     }
     base.update(overrides)
     return base
@@ -60,9 +59,9 @@ def in_process(exported_models):
         cv2.cvtColor(cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         for b in jpeg_bytes()
     ]
-    f = scannet_frames()
+    f = example_views()
     return engine.estimate(
-        images[0], images[1:], f["K"], f["poses"], "world_to_camera", working_resolution=(96, 128)
+        images[0], images[1:], f["K"], f["poses"], "camera_to_world", working_resolution=(96, 128)
     )
 
 
@@ -151,7 +150,7 @@ def bad_requests() -> list[tuple[str, dict, int, str]]:
     good = jpeg_bytes()
     tiny = cv2.imencode(".png", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
     meta = metadata()
-    f = scannet_frames()
+    f = example_views()
     singular = f["poses"].copy()
     singular[1, :3, :3] = 0
     non_rigid = f["poses"].copy()
@@ -381,25 +380,127 @@ def test_bounded_load_with_eight_clients(exported_models) -> None:
         )  # some requests were batched
 
 
+def metric(url: str, name: str, labels: str = "") -> float:
+    """One sample of the server's Prometheus text (0 where it has none yet)."""
+    prefix = f"{name}{{{labels}}}" if labels else name
+    for line in httpx.get(f"{url}/metrics").text.splitlines():
+        if line.startswith(prefix + " "):
+            return float(line.split()[-1])
+    return 0.0
+
+
+def wait_for(condition, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not reached in time")
+        time.sleep(0.02)
+
+
+SLOW = [480, 640]
+"""A working resolution whose inference takes most of a second here, so requests queue."""
+
+
 def test_sigterm_lets_the_request_in_flight_finish(exported_models) -> None:
     with running_server(exported_models("scannet")) as (url, process):
         result = {}
 
         def slow_request() -> None:
-            meta = metadata(working_resolution=[480, 640])
+            meta = metadata(working_resolution=SLOW)
             result["response"] = httpx.post(
                 f"{url}/depth?format=npz", **multipart(jpeg_bytes(), meta), timeout=120
             )
 
         thread = threading.Thread(target=slow_request)
         thread.start()
-        time.sleep(0.8)  # the request is in flight (480x640 takes seconds here)
+        wait_for(lambda: metric(url, "mvs2d_batch_size_count") == 1)  # its inference started
+        assert "response" not in result  # so SIGTERM arrives while it is in flight
         process.send_signal(signal.SIGTERM)
         thread.join(timeout=120)
         assert result["response"].status_code == 200
         # uvicorn drains, then re-raises the signal: the exit status says "ended by SIGTERM"
         assert process.wait(timeout=60) in (0, -signal.SIGTERM)
         assert '"status": 200' in process.log_path.read_text()
+
+
+def raw_request(url: str, images: list[bytes], meta: dict) -> socket.socket:
+    """Send a whole /depth request on a socket of its own and return the socket, unread."""
+    request = httpx.Client().build_request("POST", f"{url}/depth", **multipart(images, meta))
+    body = request.read()
+    head = f"POST /depth HTTP/1.1\r\nHost: {request.url.netloc.decode()}\r\n"
+    head += "".join(f"{k}: {v}\r\n" for k, v in request.headers.items() if k.lower() != "host")
+    connection = socket.create_connection((request.url.host, request.url.port))
+    connection.sendall(head.encode() + b"\r\n" + body)
+    return connection
+
+
+def timed_request(url: str, meta: dict) -> float:
+    started = time.perf_counter()
+    response = httpx.post(f"{url}/depth?format=npz", **multipart(jpeg_bytes(), meta), timeout=120)
+    assert response.status_code == 200
+    return time.perf_counter() - started
+
+
+def test_requests_whose_clients_hung_up_are_never_inferred(exported_models) -> None:
+    with running_server(exported_models("scannet"), queue_size=8) as (url, _):
+        meta = metadata(working_resolution=SLOW)
+        timed_request(url, meta)
+        idle = timed_request(url, meta)
+        inferred = metric(url, "mvs2d_batch_size_count")
+        hung_up = [raw_request(url, jpeg_bytes(), meta) for _ in range(4)]
+        # one request in inference, three waiting behind it
+        wait_for(lambda: metric(url, "mvs2d_queue_depth") == 3)
+        assert metric(url, "mvs2d_batch_size_count") == inferred + 1
+        for connection in hung_up:
+            connection.close()
+        behind = timed_request(url, meta)
+        print(f"idle {idle:.3f} s, after 4 hang-ups {behind:.3f} s ({behind / idle:.2f}x)")
+        assert metric(url, "mvs2d_dropped_requests_total", 'reason="disconnected"') == 3
+        # the one already running finished; the three queued were skipped; then ours ran
+        assert metric(url, "mvs2d_batch_size_count") == inferred + 2
+
+
+def test_requests_whose_callers_timed_out_are_never_inferred(exported_models) -> None:
+    with running_server(exported_models("scannet"), request_timeout_s=0.3) as (url, _):
+        statuses: list[int] = []
+
+        def client() -> None:
+            meta = metadata(working_resolution=SLOW)
+            response = httpx.post(f"{url}/depth", **multipart(jpeg_bytes(), meta), timeout=120)
+            statuses.append(response.status_code)
+            assert "no result within 0.3 s" in response.json()["detail"]
+
+        threads = [threading.Thread(target=client) for _ in range(3)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert statuses == [503, 503, 503]
+        wait_for(lambda: metric(url, "mvs2d_dropped_requests_total", 'reason="timeout"') == 2)
+        assert metric(url, "mvs2d_batch_size_count") == 1  # only the first was inferred
+
+
+def test_overload_gets_200_or_503_with_retry_after_and_the_server_recovers(
+    exported_models,
+) -> None:
+    with running_server(exported_models("scannet"), queue_size=2) as (url, _):
+        request = multipart(jpeg_bytes(), metadata(working_resolution=[96, 128]))
+        responses: list[httpx.Response] = []
+        start = threading.Barrier(24)
+
+        def client() -> None:
+            start.wait()
+            responses.append(httpx.post(f"{url}/depth?format=npz", **request, timeout=120))
+
+        threads = [threading.Thread(target=client) for _ in range(24)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        statuses = sorted(r.status_code for r in responses)
+        assert len(statuses) == 24 and set(statuses) == {200, 503}, statuses
+        assert all(int(r.headers["retry-after"]) >= 1 for r in responses if r.status_code == 503)
+        assert httpx.post(f"{url}/depth?format=npz", **request, timeout=120).status_code == 200
 
 
 @pytest.mark.parametrize("content", [None, b"not an onnx file"])

@@ -3,15 +3,13 @@
 import pytest
 import torch
 
-from model_export import load_official_checkpoint
-
-from fixtures import deterministic_official_state_dict
+from fixtures import deterministic_model
 from scenes import random_scene
 
 
 @pytest.fixture(scope="module")
 def model() -> torch.nn.Module:
-    return load_official_checkpoint(deterministic_official_state_dict("scannet"), "scannet")
+    return deterministic_model("scannet")
 
 
 def test_two_scenes_in_one_batch_equal_each_alone(model: torch.nn.Module) -> None:

@@ -8,15 +8,10 @@ import torch
 from safetensors.torch import load_file
 
 from model_export.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
-from model_export.train import (
-    TrainConfig,
-    cpu_has_bf16_matmul,
-    load_train_config,
-    render_pool,
-    resolve_precision,
-    snapshot,
-    train,
-)
+from model_export.training.datasets import render_pool
+from model_export.training.loop import snapshot, train
+from model_export.training.precision import cpu_has_bf16_matmul, resolve_precision
+from model_export.training.settings import TrainConfig, load_train_config
 
 TINY = dict(
     steps=4,
@@ -53,11 +48,11 @@ def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path: Path) -> None:
 
 
 def test_training_lowers_the_loss_on_a_fixed_batch(tmp_path: Path) -> None:
-    from model_export.batching import network_inputs
     from model_export.config import get_config
     from model_export.data.synthetic import render_sample
+    from model_export.inputs import network_inputs
     from model_export.mvs2d import MVS2D
-    from model_export.train import depth_loss
+    from model_export.training.objective import depth_loss
 
     torch.manual_seed(0)
     model = MVS2D(get_config("scannet")).train()
@@ -101,11 +96,16 @@ def test_auto_precision_is_bf16_exactly_where_the_cpu_multiplies_bf16(tmp_path: 
         cpuinfo.write_text(f"processor\t: 0\nflags\t\t: {flags}\n")
         assert cpu_has_bf16_matmul(cpuinfo) is expected, flags
     assert cpu_has_bf16_matmul(tmp_path / "absent") is False
-    here = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    native = any(f" {flag}" in here for flag in ("avx512_bf16", "amx_bf16"))
-    expected = torch.bfloat16 if native else None
-    assert resolve_precision("auto", torch.device("cpu")) == expected
-    assert resolve_precision("fp32", torch.device("cpu")) is None
+    cpu = torch.device("cpu")
+    cpuinfo.write_text("processor\t: 0\nflags\t\t: fpu avx512f avx512_bf16\n")
+    assert resolve_precision("auto", cpu, cpuinfo) == torch.bfloat16
+    assert resolve_precision("fp32", cpu, cpuinfo) is None
+    cpuinfo.write_text("processor\t: 0\nflags\t\t: fpu avx2\n")
+    assert resolve_precision("auto", cpu, cpuinfo) is None
+    assert resolve_precision("bf16", cpu, cpuinfo) == torch.bfloat16
+    assert resolve_precision("auto", torch.device("cuda"), cpuinfo) == torch.bfloat16
+    with pytest.raises(ValueError, match="fp32, bf16 or auto"):
+        resolve_precision("fp16", cpu, cpuinfo)
 
 
 def test_a_rendered_pool_is_what_training_reads(tmp_path: Path) -> None:

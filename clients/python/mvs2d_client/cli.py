@@ -1,28 +1,40 @@
 """``mvs2d-client``: depth for one frame, or a whole sequence (``scan``), from the shell."""
 
 import argparse
+import importlib.util
+import os
 import sys
-import threading
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 from mvs2d_client import data
 from mvs2d_client.client import Client
 from mvs2d_client.errors import MVS2DError
 from mvs2d_client.metrics import NAMES, depth_metrics
 
+POSE_CONVENTIONS = ("world_to_camera", "camera_to_world")
+AXES = ("opencv", "opengl")
+LOCAL_SERVER = "http://127.0.0.1:8000"
+DEFAULT_SERVER = os.environ.get("MVS2D_SERVER", LOCAL_SERVER)
+"""Where the service is unless --server says: ``$MVS2D_SERVER``, else the local default."""
 
-def _load_matrices(path: Path, size: int) -> np.ndarray:
-    """A text file of one or more size x size matrices (rows of numbers) -> [M, size, size]."""
-    values = np.loadtxt(path, ndmin=2)
-    if values.shape[1] != size or values.shape[0] % size:
-        raise ValueError(
-            f"{path}: expected rows of {size} numbers in blocks of {size}, got {values.shape}"
-        )
-    return values.reshape(-1, size, size)
+
+def _load_matrices(paths: list[Path], size: int) -> np.ndarray:
+    """Text files of one or more size x size matrices (rows of numbers), in order ->
+    [M, size, size]."""
+    blocks = []
+    for path in paths:
+        values = np.loadtxt(path, ndmin=2)
+        if values.shape[1] != size or values.shape[0] % size:
+            raise ValueError(
+                f"{path}: expected rows of {size} numbers in blocks of {size}, got {values.shape}"
+            )
+        blocks.append(values.reshape(-1, size, size))
+    return np.concatenate(blocks)
 
 
 def _write_outputs(
@@ -46,7 +58,7 @@ def _write_outputs(
 
 
 def depth_command(args: argparse.Namespace) -> int:
-    intrinsics = _load_matrices(args.intrinsics, 3)
+    intrinsics = _load_matrices([args.intrinsics], 3)
     poses = _load_matrices(args.poses, 4)
     with Client(args.server, timeout=args.timeout, retries=args.retries) as client:
         result = client.depth(
@@ -70,30 +82,14 @@ def depth_command(args: argparse.Namespace) -> int:
     return 0
 
 
-class _Progress:
-    """A one-line progress bar on stderr."""
-
-    def __init__(self, total: int) -> None:
-        self.total, self.done, self.started = total, 0, time.monotonic()
-        self.lock = threading.Lock()
-
-    def step(self, label: str) -> None:
-        with self.lock:
-            self.done += 1
-            width = 30
-            filled = int(width * self.done / max(self.total, 1))
-            rate = self.done / max(time.monotonic() - self.started, 1e-6)
-            bar = "#" * filled + "-" * (width - filled)
-            print(
-                f"\r[{bar}] {self.done}/{self.total} {rate:.2f} frames/s {label:<20}",
-                end="",
-                file=sys.stderr,
-            )
-            if self.done == self.total:
-                print(file=sys.stderr)
-
-
 def scan_command(args: argparse.Namespace) -> int:
+    if args.eval and importlib.util.find_spec("PIL") is None:
+        print(
+            "mvs2d-client scan: --eval reads depth PNGs with Pillow: "
+            "pip install 'mvs2d-client[images]'",
+            file=sys.stderr,
+        )
+        return 2
     folder = Path(args.folder)
     if (folder / "cameras.txt").is_file():
         frames = data.read_colmap_text(folder, args.images or folder / "images")
@@ -116,7 +112,7 @@ def scan_command(args: argparse.Namespace) -> int:
             skipped += 1
         else:
             todo.append(index)
-    progress = _Progress(len(todo))
+    progress = tqdm(total=len(todo), unit="frame", file=sys.stderr, disable=not todo)
     started = time.monotonic()
 
     def run(index: int):
@@ -155,7 +151,9 @@ def scan_command(args: argparse.Namespace) -> int:
                     )
             except (MVS2DError, OSError, ValueError) as err:
                 failed.append(f"{frame.name}: {err}")
-            progress.step(frame.name)
+            progress.set_postfix_str(frame.name)
+            progress.update(1)
+    progress.close()
     elapsed = time.monotonic() - started
     print(
         f"{len(todo) - len(failed)} frames written, {skipped} already done, {len(failed)} failed in {elapsed:.1f} s"
@@ -172,16 +170,38 @@ def scan_command(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="mvs2d-client", description="Call an mvs2d depth service."
-    )
-    parser.add_argument("--server", default="http://127.0.0.1:8000")
-    parser.add_argument("--timeout", type=float, default=300.0)
-    parser.add_argument("--retries", type=int, default=3)
-    commands = parser.add_subparsers(dest="command", required=True)
+def _connection_options(with_defaults: bool) -> argparse.ArgumentParser:
+    """--server, --timeout and --retries, for the main parser (with defaults) and for each
+    subcommand (without, so that they may come before or after the subcommand)."""
+    options = argparse.ArgumentParser(add_help=False)
 
-    one = commands.add_parser("depth", help="depth of one source image")
+    def default(value: object) -> object:
+        return value if with_defaults else argparse.SUPPRESS
+
+    options.add_argument(
+        "--server",
+        default=default(DEFAULT_SERVER),
+        help=f"service URL (default: $MVS2D_SERVER, else {LOCAL_SERVER})",
+    )
+    options.add_argument(
+        "--timeout", type=float, default=default(300.0), help="seconds per request (default 300)"
+    )
+    options.add_argument(
+        "--retries", type=int, default=default(3), help="retries of 503s and connection errors"
+    )
+    return options
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mvs2d-client",
+        description="Call an mvs2d depth service.",
+        parents=[_connection_options(with_defaults=True)],
+    )
+    commands = parser.add_subparsers(dest="command", required=True)
+    connection = _connection_options(with_defaults=False)
+
+    one = commands.add_parser("depth", help="depth of one source image", parents=[connection])
     one.add_argument("--source", type=Path, required=True)
     one.add_argument(
         "--reference", type=Path, action="append", required=True, help="repeat per reference"
@@ -189,23 +209,29 @@ def main(argv: list[str] | None = None) -> int:
     one.add_argument(
         "--intrinsics", type=Path, required=True, help="3x3 (shared) or one 3x3 per view"
     )
-    one.add_argument("--poses", type=Path, required=True, help="one 4x4 per view, source first")
     one.add_argument(
-        "--pose-convention", required=True, choices=["world_to_camera", "camera_to_world"]
+        "--poses",
+        type=Path,
+        nargs="+",
+        required=True,
+        help="files of 4x4 poses, read in order: one per view, source first",
     )
-    one.add_argument("--axes", default="opencv", choices=["opencv", "opengl"])
+    one.add_argument("--pose-convention", required=True, choices=POSE_CONVENTIONS)
+    one.add_argument("--axes", default="opencv", choices=AXES)
     one.add_argument("--unit-scale", type=float, default=1.0, help="metres per pose unit")
     one.add_argument("--out", type=Path, required=True, help=".png (16-bit mm) or .npy (float32)")
     one.set_defaults(run=depth_command)
 
     scan = commands.add_parser(
-        "scan", help="every frame of a ScanNet-style folder or COLMAP text model"
+        "scan",
+        help="every frame of a ScanNet-style folder or COLMAP text model",
+        parents=[connection],
     )
     scan.add_argument("folder")
     scan.add_argument("--out", required=True)
     scan.add_argument(
         "--pose-convention",
-        choices=["world_to_camera", "camera_to_world"],
+        choices=POSE_CONVENTIONS,
         help="of the ScanNet-style pose files (COLMAP is world_to_camera)",
     )
     scan.add_argument(
@@ -222,8 +248,11 @@ def main(argv: list[str] | None = None) -> int:
     scan.add_argument("--min-depth", type=float, default=0.3)
     scan.add_argument("--max-depth", type=float, default=10.0)
     scan.set_defaults(run=scan_command)
+    return parser
 
-    args = parser.parse_args(argv)
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     try:
         return args.run(args)
     except (MVS2DError, OSError, ValueError) as err:

@@ -1,8 +1,8 @@
 """Fixtures for the client tests: a real mvs2d server on 127.0.0.1.
 
 The client is installed alone; the server runs in another Python that has the service
-(``MVS2D_SERVER_PYTHON``, default this one) with the model ``MVS2D_TEST_MODEL``. The shared
-fixtures are at ``MVS2D_SHARED`` (default ../../../shared from this file).
+(``MVS2D_SERVER_PYTHON``, default this one) with the model ``MVS2D_TEST_MODEL``. The views come
+from the sample scene the repository ships (``examples/room``).
 """
 
 import os
@@ -16,8 +16,7 @@ import httpx
 import pytest
 
 REPO = Path(__file__).resolve().parents[3]
-SHARED = Path(os.environ.get("MVS2D_SHARED", REPO.parent / "shared"))
-SCANNET = SHARED / "fixtures" / "scannet_scene0708_00"
+EXAMPLE = REPO / "examples" / "room"
 
 
 def _free_port() -> int:
@@ -81,12 +80,15 @@ def server():
 
 
 @pytest.fixture(scope="session")
-def scannet() -> dict:
+def views() -> dict:
+    """Three views of the sample scene: image paths, world-to-camera ``poses`` (its files store
+    camera-to-world), the shared ``K``."""
     import numpy as np
 
-    frames = (2, 3, 4)
+    frames = (0, 1, 2)
+    camera_to_world = np.stack([np.loadtxt(EXAMPLE / "pose" / f"{i:06d}.txt") for i in frames])
     return {
-        "images": [SCANNET / "rgb" / f"{i:06d}.jpg" for i in frames],
-        "poses": np.stack([np.loadtxt(SCANNET / "pose" / f"{i:06d}.txt") for i in frames]),
-        "K": np.loadtxt(SCANNET / "intrinsics.txt"),
+        "images": [EXAMPLE / "rgb" / f"{i:06d}.jpg" for i in frames],
+        "poses": np.linalg.inv(camera_to_world),
+        "K": np.loadtxt(EXAMPLE / "intrinsics.txt"),
     }

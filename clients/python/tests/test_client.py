@@ -21,20 +21,20 @@ from mvs2d_client.png import encode_png
 WORKING = (96, 128)
 
 
-def frames_request(scannet: dict, **overrides) -> dict:
+def frames_request(views: dict, **overrides) -> dict:
     """Keyword arguments of ``depth`` for the real ScanNet frames."""
     request = dict(
-        source=scannet["images"][0],
-        references=scannet["images"][1:],
-        intrinsics=scannet["K"],
-        poses=scannet["poses"],
+        source=views["images"][0],
+        references=views["images"][1:],
+        intrinsics=views["K"],
+        poses=views["poses"],
         pose_convention="world_to_camera",
         working_resolution=WORKING,
     )
     return request | overrides
 
 
-def test_result_equals_the_engine_in_process(server, scannet) -> None:
+def test_result_equals_the_engine_in_process(server, views) -> None:
     expected_path = os.environ.get("MVS2D_EXPECTED_DEPTH")
     if not expected_path:
         pytest.fail(
@@ -42,7 +42,7 @@ def test_result_equals_the_engine_in_process(server, scannet) -> None:
         )
     expected = np.load(expected_path)
     with Client(server.url) as client:
-        result = client.depth(**frames_request(scannet))
+        result = client.depth(**frames_request(views))
         assert client.ready() and client.model()["variant"] == "scannet"
     assert result.depth.shape == (480, 640) and result.depth.dtype == np.float32
     np.testing.assert_allclose(result.depth, expected["depth"], atol=1e-5)
@@ -52,26 +52,26 @@ def test_result_equals_the_engine_in_process(server, scannet) -> None:
     assert "inference" in result.timings_ms and result.request_id
 
 
-def test_the_async_client_gives_the_same(server, scannet) -> None:
+def test_the_async_client_gives_the_same(server, views) -> None:
     async def run():
         async with AsyncClient(server.url) as client:
-            return await client.depth(**frames_request(scannet))
+            return await client.depth(**frames_request(views))
 
     with Client(server.url) as client:
-        sync = client.depth(**frames_request(scannet))
+        sync = client.depth(**frames_request(views))
     np.testing.assert_array_equal(asyncio.run(run()).depth, sync.depth)
 
 
-def test_arrays_and_bytes_are_accepted(server, scannet) -> None:
+def test_arrays_and_bytes_are_accepted(server, views) -> None:
     source = np.zeros((96, 128, 3), np.uint8)
     source[::8] = 255
-    k = scannet["K"] * [[0.2], [0.2], [1]]
+    k = views["K"] * [[0.2], [0.2], [1]]
     with Client(server.url) as client:
         result = client.depth(
             source,
-            [scannet["images"][1].read_bytes()],
-            np.stack([k, scannet["K"]]),
-            scannet["poses"][:2],
+            [views["images"][1].read_bytes()],
+            np.stack([k, views["K"]]),
+            views["poses"][:2],
             "world_to_camera",
         )
     assert result.depth.shape == (96, 128)
@@ -85,15 +85,13 @@ def test_arrays_and_bytes_are_accepted(server, scannet) -> None:
         (b"GIF89a" + bytes(20), UnsupportedMediaTypeError, "not a JPEG or PNG"),
     ],
 )
-def test_server_errors_become_typed_exceptions(server, scannet, source, error, message) -> None:
+def test_server_errors_become_typed_exceptions(server, views, source, error, message) -> None:
     with Client(server.url, retries=0) as client, pytest.raises(error) as caught:
-        client.depth(
-            source, scannet["images"][1:], scannet["K"], scannet["poses"], "world_to_camera"
-        )
+        client.depth(source, views["images"][1:], views["K"], views["poses"], "world_to_camera")
     assert message in caught.value.detail and caught.value.request_id
 
 
-def test_too_large_and_invalid(server, scannet) -> None:
+def test_too_large_and_invalid(server, views) -> None:
     import struct
     import zlib
 
@@ -105,16 +103,14 @@ def test_too_large_and_invalid(server, scannet) -> None:
         + header
         + struct.pack(">I", zlib.crc32(b"IHDR" + header))
     )
-    bad = scannet["poses"].copy()
+    bad = views["poses"].copy()
     bad[1, 0, 0] = 3.0
     with Client(server.url, retries=0) as client:
         with pytest.raises(PayloadTooLargeError, match="pixels"):
-            client.depth(
-                bomb, scannet["images"][1:], scannet["K"], scannet["poses"], "world_to_camera"
-            )
+            client.depth(bomb, views["images"][1:], views["K"], views["poses"], "world_to_camera")
         with pytest.raises(InvalidInputError) as caught:
             client.depth(
-                scannet["images"][0], scannet["images"][1:], scannet["K"], bad, "world_to_camera"
+                views["images"][0], views["images"][1:], views["K"], bad, "world_to_camera"
             )
     assert (
         caught.value.field == "poses"
@@ -123,17 +119,17 @@ def test_too_large_and_invalid(server, scannet) -> None:
     )
 
 
-def test_a_503_with_retry_after_is_retried_then_succeeds(server, scannet) -> None:
+def test_a_503_with_retry_after_is_retried_then_succeeds(server, views) -> None:
     """queue_size = 1: with one request in inference and one queued, a third gets 503."""
     import httpx
 
     def busy() -> None:
         with Client(server.url, retries=0) as c:
             c.depth(
-                scannet["images"][0],
-                scannet["images"][1:],
-                scannet["K"],
-                scannet["poses"],
+                views["images"][0],
+                views["images"][1:],
+                views["K"],
+                views["poses"],
                 "world_to_camera",
                 working_resolution=(480, 640),
             )
@@ -144,7 +140,7 @@ def test_a_503_with_retry_after_is_retried_then_succeeds(server, scannet) -> Non
         t.start()
         threading.Event().wait(0.3)
     with Client(server.url, retries=10) as client:
-        result = client.depth(**frames_request(scannet))
+        result = client.depth(**frames_request(views))
     for t in threads:
         t.join()
     assert result.depth.shape == (480, 640)
@@ -163,7 +159,7 @@ def _count_503(metrics: str) -> float:
     return total
 
 
-def test_a_dead_server_gives_a_clear_connection_error(scannet) -> None:
+def test_a_dead_server_gives_a_clear_connection_error(views) -> None:
     with (
         Client("http://127.0.0.1:9", retries=1, timeout=2) as client,
         pytest.raises(ServiceConnectionError) as caught,

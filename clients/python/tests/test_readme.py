@@ -1,19 +1,18 @@
-"""The README's example runs as written (against the test server, on the real ScanNet frames)."""
+"""The README's example runs as written from the repository root (against the test server)."""
 
 import os
 import re
 from pathlib import Path
 
-from conftest import SCANNET
+from conftest import REPO
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
 
-def test_the_readme_example_runs(server, tmp_path: Path, capsys) -> None:
+def test_the_readme_example_runs(server, capsys) -> None:
     code = re.search(r"```python\n(.*?)```", README.read_text(), re.DOTALL).group(1)
-    (tmp_path / "scene").symlink_to(SCANNET)
     cwd = os.getcwd()
-    os.chdir(tmp_path)
+    os.chdir(REPO)
     try:
         exec(compile(code.replace("http://127.0.0.1:8000", server.url), str(README), "exec"), {})
     finally:

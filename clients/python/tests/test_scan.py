@@ -5,7 +5,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-from conftest import SCANNET
+from conftest import EXAMPLE
 from PIL import Image
 
 from mvs2d_client.cli import main
@@ -13,18 +13,18 @@ from mvs2d_client.metrics import depth_metrics
 
 
 def make_folder(root: Path) -> Path:
-    """Three ScanNet frames at 160x120 (world-to-camera poses), GT depth for all three."""
+    """Three frames of the sample scene at 160x120 (camera-to-world poses), GT depth for all."""
     for sub in ("rgb", "pose", "depth"):
         (root / sub).mkdir(parents=True)
-    for i in (2, 3, 4):
-        with Image.open(SCANNET / "rgb" / f"{i:06d}.jpg") as image:
+    for i in (0, 1, 2):
+        with Image.open(EXAMPLE / "rgb" / f"{i:06d}.jpg") as image:
             image.resize((160, 120), Image.Resampling.BOX).save(
                 root / "rgb" / f"{i:06d}.jpg", quality=95
             )
-        shutil.copy(SCANNET / "pose" / f"{i:06d}.txt", root / "pose" / f"{i:06d}.txt")
-        with Image.open(SCANNET / "depth" / "000002.png") as depth:
+        shutil.copy(EXAMPLE / "pose" / f"{i:06d}.txt", root / "pose" / f"{i:06d}.txt")
+        with Image.open(EXAMPLE / "depth" / f"{i:06d}.png") as depth:
             depth.resize((160, 120), Image.Resampling.NEAREST).save(root / "depth" / f"{i:06d}.png")
-    k = np.loadtxt(SCANNET / "intrinsics.txt") * [[0.25], [0.25], [1]]
+    k = np.loadtxt(EXAMPLE / "intrinsics.txt") * [[0.25], [0.25], [1]]
     np.savetxt(root / "intrinsics.txt", k)
     return root
 
@@ -40,23 +40,23 @@ def test_scan_writes_resumes_and_evaluates(server, tmp_path: Path, capsys) -> No
         "--out",
         str(out),
         "--pose-convention",
-        "world_to_camera",
+        "camera_to_world",
     ]
     assert main(args) == 0
     first = capsys.readouterr().out
     assert "3 frames written, 0 already done, 0 failed" in first
-    for stem in ("000002", "000003", "000004"):
+    for stem in ("000000", "000001", "000002"):
         for suffix in ("_depth.png", "_depth.npy", "_confidence.npy", "_preview.png", ".ply"):
             assert (out / f"{stem}{suffix}").is_file(), stem + suffix
-    kept = (out / "000002_depth.npy").stat().st_mtime_ns
-    (out / "000004_depth.png").unlink()  # as if interrupted before this frame was finished
+    kept = (out / "000000_depth.npy").stat().st_mtime_ns
+    (out / "000002_depth.png").unlink()  # as if interrupted before this frame was finished
     assert main([*args, "--eval"]) == 0
     second = capsys.readouterr().out
     assert "1 frames written, 2 already done, 0 failed" in second
-    assert (out / "000002_depth.npy").stat().st_mtime_ns == kept
+    assert (out / "000000_depth.npy").stat().st_mtime_ns == kept
     # --eval covers the frame it computed; check its numbers against numpy directly
-    predicted = np.load(out / "000004_depth.npy")
-    with Image.open(folder / "depth" / "000004.png") as image:
+    predicted = np.load(out / "000002_depth.npy")
+    with Image.open(folder / "depth" / "000002.png") as image:
         gt = np.asarray(image, dtype=np.float64) / 1000
     expected = depth_metrics(predicted, gt, 0.3, 10.0)
     printed = dict(re.findall(r"^\s+(\S+) ([0-9.]+)$", second, re.MULTILINE))
@@ -69,3 +69,21 @@ def test_scan_needs_the_pose_convention(tmp_path: Path, capsys) -> None:
     folder = make_folder(tmp_path / "scene")
     assert main(["scan", str(folder), "--out", str(tmp_path / "o")]) == 2
     assert "give --pose-convention" in capsys.readouterr().err
+
+
+def test_connection_options_go_before_or_after_the_subcommand() -> None:
+    from mvs2d_client.cli import DEFAULT_SERVER, build_parser
+
+    parser = build_parser()
+    tail = ["scan", "f", "--out", "o"]
+    before = parser.parse_args(["--server", "http://a:1", "--retries", "5", *tail])
+    after = parser.parse_args([*tail, "--server", "http://a:1", "--retries", "5"])
+    neither = parser.parse_args(tail)
+    for args in (before, after):
+        assert (args.server, args.retries, args.timeout) == ("http://a:1", 5, 300.0)
+    assert (neither.server, neither.retries) == (DEFAULT_SERVER, 3)
+    depth = parser.parse_args(
+        ["depth", "--source", "s", "--reference", "r", "--intrinsics", "k", "--timeout", "9"]
+        + ["--poses", "a", "b", "--pose-convention", "camera_to_world", "--out", "o.png"]
+    )
+    assert depth.timeout == 9.0 and [p.name for p in depth.poses] == ["a", "b"]

@@ -1,23 +1,35 @@
-"""A bounded inference queue that batches requests of the same input shape.
+"""A bounded inference queue that batches requests of the same input shape and drops work
+nobody waits for.
 
 Requests wait in an ``asyncio.Queue`` of ``queue_size``; a full queue is refused at once (the
-caller answers 503 with Retry-After). One worker task takes up to ``max_batch`` requests that
-arrive within ``max_wait`` seconds, groups them by input shape, and runs each group as one
+caller answers 503 with Retry-After). One worker task takes up to ``max_batch`` live requests
+that arrive within ``max_wait`` seconds, groups them by input shape, and runs each group as one
 session call on a dedicated thread, so inference never blocks the event loop.
+
+A request whose caller stops waiting (its timeout passed, or its client disconnected) is
+*abandoned*: it is never inferred, no batch waits for it, and ``on_drop(reason)`` counts it. A
+request abandoned while its batch is already running is still answered by the session call,
+and its result is discarded.
 """
 
 import asyncio
 import time
 from collections import defaultdict
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 from service.engine import DepthEngine, PreparedInput
 
+DROP_REASONS = ("timeout", "disconnected", "cancelled")
+
 
 class QueueFull(Exception):
     """No room in the queue: retry later."""
+
+
+class ClientDisconnected(Exception):
+    """The client went away before its result was ready."""
 
 
 @dataclass
@@ -25,6 +37,12 @@ class _Job:
     item: PreparedInput
     future: asyncio.Future
     enqueued: float = field(default_factory=time.perf_counter)
+    abandoned: str | None = None
+    """Why the caller stopped waiting (one of :data:`DROP_REASONS`), None while it waits."""
+
+    def abandon(self, reason: str) -> None:
+        self.abandoned = reason
+        self.future.cancel()
 
 
 class InferenceQueue:
@@ -35,10 +53,11 @@ class InferenceQueue:
         max_batch: int,
         max_wait: float,
         on_batch: Callable[[int], None] = lambda size: None,
+        on_drop: Callable[[str], None] = lambda reason: None,
     ) -> None:
         self.engine = engine
         self.max_batch, self.max_wait = max_batch, max_wait
-        self.on_batch = on_batch
+        self.on_batch, self.on_drop = on_batch, on_drop
         self.queue: asyncio.Queue[_Job] = asyncio.Queue(maxsize=queue_size)
         self.executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inference")
         self.worker: asyncio.Task | None = None
@@ -55,26 +74,64 @@ class InferenceQueue:
     def depth(self) -> int:
         return self.queue.qsize()
 
-    async def submit(self, item: PreparedInput, timeout: float) -> dict:
-        """Outputs for ``item``; raises QueueFull at once, TimeoutError after ``timeout``."""
+    async def submit(
+        self,
+        item: PreparedInput,
+        timeout: float,
+        disconnected: Callable[[], Awaitable[None]] | None = None,
+    ) -> dict:
+        """Outputs for ``item``.
+
+        Raises QueueFull at once, TimeoutError after ``timeout`` seconds, ClientDisconnected
+        when ``disconnected()`` (an awaitable that returns once the client is gone) returns
+        first; in the last two cases the request is abandoned.
+        """
         job = _Job(item, asyncio.get_running_loop().create_future())
         try:
             self.queue.put_nowait(job)
         except asyncio.QueueFull:
             raise QueueFull from None
-        return await asyncio.wait_for(asyncio.shield(job.future), timeout)
+        watcher = asyncio.ensure_future(disconnected()) if disconnected else None
+        waiting = {job.future} if watcher is None else {job.future, watcher}
+        try:
+            done, _ = await asyncio.wait(waiting, timeout=timeout, return_when="FIRST_COMPLETED")
+        except asyncio.CancelledError:
+            job.abandon("cancelled")
+            raise
+        finally:
+            if watcher is not None:
+                watcher.cancel()
+        if job.future.done():
+            return job.future.result()
+        if watcher is not None and watcher in done:
+            job.abandon("disconnected")
+            raise ClientDisconnected
+        job.abandon("timeout")
+        raise TimeoutError
+
+    def _live(self, job: _Job) -> bool:
+        """Whether ``job`` still has a caller; counts it as dropped if not."""
+        if job.abandoned is None:
+            return True
+        self.on_drop(job.abandoned)
+        return False
+
+    async def _next_live(self) -> _Job:
+        while not self._live(job := await self.queue.get()):
+            pass
+        return job
 
     async def _run(self) -> None:
         loop = asyncio.get_running_loop()
         while True:
-            jobs = [await self.queue.get()]
+            jobs = [await self._next_live()]
             deadline = loop.time() + self.max_wait
             while len(jobs) < self.max_batch:
                 remaining = deadline - loop.time()
                 if remaining <= 0:
                     break
                 try:
-                    jobs.append(await asyncio.wait_for(self.queue.get(), remaining))
+                    jobs.append(await asyncio.wait_for(self._next_live(), remaining))
                 except TimeoutError:
                     break
             groups: dict[tuple, list[_Job]] = defaultdict(list)
@@ -84,7 +141,7 @@ class InferenceQueue:
                 await self._infer(loop, group)
 
     async def _infer(self, loop: asyncio.AbstractEventLoop, group: list[_Job]) -> None:
-        live = [job for job in group if not job.future.done()]  # timed-out callers are gone
+        live = [job for job in group if self._live(job)]  # abandoned while the batch filled
         if not live:
             return
         started = time.perf_counter()

@@ -1,0 +1,50 @@
+"""The ``mvs2d-train`` command line: every TrainConfig setting is also a flag."""
+
+import argparse
+import logging
+from dataclasses import fields
+from pathlib import Path
+
+from model_export import training
+from model_export.training.datasets import render_pool
+from model_export.training.loop import snapshot, train
+from model_export.training.settings import TrainConfig, load_train_config
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="mvs2d-train", description=training.__doc__.split("\n")[0]
+    )
+    parser.add_argument("--config", type=Path, help="TOML file of TrainConfig settings")
+    parser.add_argument("--resume", action="store_true", help="continue out_dir/last.pt")
+    parser.add_argument(
+        "--snapshot", type=Path, help="only write out_dir/last.pt as fp16 safetensors here"
+    )
+    parser.add_argument(
+        "--render-pool",
+        type=int,
+        metavar="WORKERS",
+        help="first render the scene pool into sample_cache with this many processes",
+    )
+    for f in fields(TrainConfig):
+        kind = f.type if f.type in (int, float, str) else str
+        parser.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind, default=None)
+    args = vars(parser.parse_args(argv))
+    config_path, resume, snapshot_path, pool_workers = (
+        args.pop("config"),
+        args.pop("resume"),
+        args.pop("snapshot"),
+        args.pop("render_pool"),
+    )
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
+    config = load_train_config(config_path, args)
+    if snapshot_path is not None:
+        step = snapshot(Path(config.out_dir), snapshot_path)
+        print(f"wrote {snapshot_path} (step {step})")
+        return 0
+    if pool_workers is not None:
+        rendered = render_pool(config, pool_workers)
+        print(f"rendered {rendered} samples into {config.sample_cache}")
+    final = train(config, resume=resume)
+    print(f"wrote {final}")
+    return 0

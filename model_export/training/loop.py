@@ -1,0 +1,154 @@
+"""The training loop: build or resume a run, train, validate, checkpoint, snapshot."""
+
+import json
+import logging
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from model_export.checkpoint import load_checkpoint, save_checkpoint
+from model_export.config import get_config
+from model_export.inputs import network_inputs
+from model_export.mvs2d import MVS2D
+from model_export.official import load_official_checkpoint
+from model_export.training.datasets import training_dataset
+from model_export.training.objective import colour_augment, depth_loss
+from model_export.training.precision import resolve_precision
+from model_export.training.provenance import checkpoint_metadata, starting_point
+from model_export.training.settings import TrainConfig
+from model_export.training.validation import validate
+
+log = logging.getLogger("mvs2d.train")
+
+
+def build_initial_model(config: TrainConfig) -> MVS2D:
+    """The run's first weights: an original release checkpoint, one of ours, or a seeded init."""
+    if config.init_official:
+        return load_official_checkpoint(config.init_official, config.variant)
+    if config.init_checkpoint:
+        return load_checkpoint(config.init_checkpoint)
+    torch.manual_seed(config.seed)
+    return MVS2D(get_config(config.variant, training_resolution=(config.height, config.width)))
+
+
+class _StepSampler(torch.utils.data.Sampler[int]):
+    """Indices from ``first * batch``: step s always sees samples s*batch .. s*batch+batch-1."""
+
+    def __init__(self, first_step: int, steps: int, batch_size: int) -> None:
+        self.indices = range(first_step * batch_size, steps * batch_size)
+
+    def __iter__(self):
+        return iter(self.indices)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+
+def train(config: TrainConfig, resume: bool = False) -> Path:
+    """Run (or resume) training; returns the path of the final safetensors checkpoint."""
+    out = Path(config.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    autocast_dtype = resolve_precision(config.precision, device)
+    state_path = out / "last.pt"
+    model = build_initial_model(config).to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.learning_rate)
+    step, start = 0, starting_point(config)
+    if resume and state_path.exists():
+        state = torch.load(state_path, map_location=device, weights_only=True)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        step, start = int(state["step"]), state.get("started_from", start)
+        log.info("resumed %s at step %d", state_path, step)
+    elif resume:
+        log.info("nothing to resume in %s: starting at step 0", out)
+    (out / "config.json").write_text(json.dumps(asdict(config), indent=2))
+    loader = torch.utils.data.DataLoader(
+        training_dataset(config),
+        batch_size=config.batch_size,
+        sampler=_StepSampler(step, config.steps, config.batch_size),
+        num_workers=config.num_workers,
+        worker_init_fn=_one_thread,
+        persistent_workers=config.num_workers > 0,
+    )
+    model.train()
+    log_file = (out / "log.jsonl").open("a")
+    precision = "fp32" if autocast_dtype is None else "bf16"
+    log_file.write(
+        json.dumps({"step": step, "start": {"device": str(device), "precision": precision}}) + "\n"
+    )
+    log.info("training on %s in %s from step %d", device, precision, step)
+    progress = tqdm(total=config.steps, initial=step, desc="train", dynamic_ncols=True)
+    started, data_wait = time.perf_counter(), 0.0
+    fetch_start = time.perf_counter()
+    for batch in loader:
+        data_wait += time.perf_counter() - fetch_start
+        generator = torch.Generator().manual_seed(step)
+        images = colour_augment(batch["images"], generator).to(device)
+        inputs = network_inputs(images, batch["intrinsics"], batch["world_to_camera"])
+        target = batch["depths"][:, :1].to(device)
+        with torch.autocast(
+            device.type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None
+        ):
+            outputs = model(*inputs)
+        loss = depth_loss(outputs, target, model)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        step += 1
+        progress.update(1)
+        progress.set_postfix(loss=f"{loss.item():.4f}")
+        if step % config.log_every == 0:
+            elapsed = time.perf_counter() - started
+            record = {"step": step, "loss": loss.item(), "seconds": elapsed, "data_wait": data_wait}
+            log_file.write(json.dumps(record) + "\n")
+            log_file.flush()
+        if step % config.checkpoint_every == 0 or step == config.steps:
+            _save_state(state_path, model, optimizer, step, start)
+        if step % config.validate_every == 0 or step == config.steps:
+            metrics = validate(model, config, device)
+            log_file.write(json.dumps({"step": step, "validation": metrics}) + "\n")
+            log_file.flush()
+            progress.write(
+                f"step {step}: validation abs_rel {metrics['abs_rel']:.4f} "
+                f"delta_1.25 {metrics['delta_1.25']:.3f}"
+            )
+        fetch_start = time.perf_counter()
+    progress.close()
+    final = out / "model.safetensors"
+    save_checkpoint(model.cpu().eval(), final, extra=checkpoint_metadata(config, step, start))
+    return final
+
+
+def _one_thread(_worker: int) -> None:
+    torch.set_num_threads(1)
+
+
+def snapshot(out_dir: Path, path: Path, dtype: torch.dtype = torch.float16) -> int:
+    """Write the run's latest state (``out_dir/last.pt``) as a safetensors checkpoint; returns its step."""
+    config = TrainConfig(**json.loads((out_dir / "config.json").read_text()))
+    state = torch.load(out_dir / "last.pt", map_location="cpu", weights_only=True)
+    model = build_initial_model(replace(config, init_official="", init_checkpoint=""))
+    model.load_state_dict(state["model"])
+    step = int(state["step"])
+    start = state["started_from"] if "started_from" in state else starting_point(config)
+    save_checkpoint(model.eval(), path, dtype=dtype, extra=checkpoint_metadata(config, step, start))
+    return step
+
+
+def _save_state(
+    path: Path, model: MVS2D, optimizer: torch.optim.Optimizer, step: int, started_from: str
+) -> None:
+    """Atomically write the run state (a crash mid-write leaves the previous one)."""
+    temporary = path.with_suffix(".tmp")
+    state = {
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "step": step,
+        "started_from": started_from,
+    }
+    torch.save(state, temporary)
+    temporary.replace(path)

@@ -1,0 +1,35 @@
+"""What a checkpoint's weights are: where its run started and how it trained."""
+
+from pathlib import Path
+
+from model_export.checkpoint import read_checkpoint_metadata
+from model_export.training.settings import TrainConfig
+
+TRAINING_DATA = (
+    "synthetic rendered rooms and object clutter (model_export.data; scikit-image photos and "
+    "procedural textures), 3-view groups, 5-50 cm baselines"
+)
+
+
+def starting_point(config: TrainConfig) -> str:
+    """What the run's first weights are ("" = random init), read when the run starts and kept
+    in its state, so that a later change to the initial file cannot change the record."""
+    if config.init_official:
+        return f"original release checkpoint {Path(config.init_official).name}"
+    if config.init_checkpoint:
+        return read_checkpoint_metadata(config.init_checkpoint).get("weights", "unknown")
+    return ""
+
+
+def provenance(config: TrainConfig, step: int, start: str) -> str:
+    """What a checkpoint of this run at ``step`` is: its ``start`` and its training."""
+    scenes = f"a pool of {config.scene_pool}" if config.scene_pool else "fresh"
+    trained = f"{step} steps of batch {config.batch_size} on {scenes} synthetic scenes"
+    return (
+        f"{start}; then mvs2d-train {trained}" if start else f"mvs2d-train from scratch, {trained}"
+    )
+
+
+def checkpoint_metadata(config: TrainConfig, step: int, start: str) -> dict[str, str]:
+    """The ``weights`` and ``training_data`` entries every checkpoint of the run carries."""
+    return {"weights": provenance(config, step, start), "training_data": TRAINING_DATA}

@@ -1,0 +1,1 @@
+"""The HTTP routes, one module per concern, over the shared :class:`~service.state.ServiceState`."""

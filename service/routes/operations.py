@@ -1,0 +1,52 @@
+"""Liveness, readiness, the served model's description and Prometheus metrics."""
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends
+from fastapi.responses import Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from mvs2d_contract.onnx_io import OUTPUT_MEANINGS
+from service.openapi import PROBLEM
+from service.schemas import ModelInfo
+from service.state import ServiceState, service_state
+
+router = APIRouter()
+State = Annotated[ServiceState, Depends(service_state)]
+
+
+@router.get("/healthz", summary="The process is alive")
+async def healthz() -> dict[str, str]:
+    return {"status": "alive"}
+
+
+@router.get("/readyz", summary="The model is loaded and warmed up", responses={503: PROBLEM})
+async def readyz(state: State) -> dict[str, str]:
+    state.require_ready()
+    return {"status": "ready"}
+
+
+@router.get("/v1/model", response_model=ModelInfo, summary="What the served model is")
+async def model_info(state: State) -> ModelInfo:
+    engine = state.engine
+    m = engine.metadata
+    return ModelInfo(
+        id=engine.model_id,
+        variant=m.variant,
+        attention_layers=list(m.attention_layers),
+        depth_range=[m.min_depth, m.max_depth],
+        depth_unit=m.depth_unit,
+        num_hypotheses=m.num_hypotheses,
+        trained_views=m.trained_views,
+        training_resolution=list(m.training_resolution),
+        training_data=m.training_data,
+        weights=m.weights,
+        outputs={k: OUTPUT_MEANINGS[k] for k in m.outputs},
+        execution_provider=engine.provider,
+    )
+
+
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response)
+async def prometheus(state: State) -> Response:
+    state.metrics.queue_depth.set(state.queue.depth if state.queue is not None else 0)
+    return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
