@@ -26,7 +26,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "benchmarks")]
 from engine_vs_torch import _export_deterministic  # noqa: E402
 from live_server import running_server  # noqa: E402
 
-from service.engine import DepthEngine, EngineOptions  # noqa: E402
+from service.engine import DepthEngine, DepthQuery, EngineOptions  # noqa: E402
 
 from fixtures import SCANNET, scannet_frames  # noqa: E402
 
@@ -78,12 +78,14 @@ def main() -> None:
         for _ in range(max(5, args.requests // 4)):
             started = time.perf_counter()
             engine.estimate(
-                images[0],
-                images[1:],
-                frames["K"],
-                frames["poses"],
-                "world_to_camera",
-                working_resolution=tuple(args.size),
+                DepthQuery(
+                    images[0],
+                    images[1:],
+                    frames["K"],
+                    frames["poses"],
+                    "world_to_camera",
+                    working_resolution=tuple(args.size),
+                )
             )
             times.append(time.perf_counter() - started)
         in_process = statistics.median(times)

@@ -28,7 +28,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "clients" / "python")
 from live_server import free_port  # noqa: E402
 
 from mvs2d_client import Client  # noqa: E402
-from service.engine import DepthEngine  # noqa: E402
+from service.engine import DepthEngine, DepthQuery  # noqa: E402
 from service.settings import BUNDLED_MODEL  # noqa: E402
 
 from fixtures import EXAMPLE, example_views  # noqa: E402
@@ -101,7 +101,9 @@ def main() -> None:
     engine = DepthEngine(BUNDLED_MODEL)
     images = [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in paths]
     t0 = time.perf_counter()
-    expected = engine.estimate(images[0], images[1:], f["K"], f["poses"], "camera_to_world")
+    expected = engine.estimate(
+        DepthQuery(images[0], images[1:], f["K"], f["poses"], "camera_to_world")
+    )
     outside = time.perf_counter() - t0
     difference = float(np.abs(result.depth - expected.depth).max())
     print(f"image {args.tag}: {size}; pip list: {len(names)} packages, no torch")

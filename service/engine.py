@@ -67,6 +67,28 @@ class EngineOptions:
     warmup: bool = True
 
 
+@dataclass(frozen=True)
+class DepthQuery:
+    """One depth request as the engine takes it."""
+
+    source: np.ndarray
+    """[h, w, 3] RGB (or [h, w] grey), uint8, uint16 or float in [0, 1]."""
+    references: list[np.ndarray]
+    """The other views, each of any size."""
+    intrinsics: np.ndarray
+    """[3, 3] shared, or [V, 3, 3] one per view (source first), in pixels of each view's own
+    image."""
+    poses: np.ndarray
+    """[V, 4, 4], source first, in ``pose_convention`` and ``axes``."""
+    pose_convention: PoseConvention
+    axes: Axes = "opencv"
+    unit_scale: float = 1.0
+    """Metres per caller unit (translations and the returned depth are in caller units)."""
+    working_resolution: tuple[int, int] | None = None
+    """(H, W) multiples of 32; default: the model's training pixel count at the source's
+    aspect ratio."""
+
+
 @dataclass
 class PreparedInput:
     """One request at the working resolution, batch axis of 1, plus what ``finish`` needs."""
@@ -153,34 +175,12 @@ class DepthEngine:
         k = np.array([[0.9 * width, 0, width / 2], [0, 0.9 * width, height / 2], [0, 0, 1]])
         poses = np.repeat(np.eye(4)[None], views, 0)
         poses[1:, 0, 3] = 0.1
-        self.estimate(image, [image] * (views - 1), k, poses, "world_to_camera")
+        self.estimate(DepthQuery(image, [image] * (views - 1), k, poses, "world_to_camera"))
 
-    def prepare(
-        self,
-        source: np.ndarray,
-        references: list[np.ndarray],
-        intrinsics: np.ndarray,
-        poses: np.ndarray,
-        pose_convention: PoseConvention,
-        axes: Axes = "opencv",
-        unit_scale: float = 1.0,
-        working_resolution: tuple[int, int] | None = None,
-    ) -> PreparedInput:
-        """Validate and convert one request to network inputs at the working resolution.
-
-        Args:
-            source: [h, w, 3] RGB (or [h, w] grey), uint8, uint16 or float in [0, 1].
-            references: the other views, each of any size.
-            intrinsics: [3, 3] shared, or [V, 3, 3] one per view (source first), in pixels of
-                each view's own image.
-            poses: [V, 4, 4], source first, in ``pose_convention`` (``world_to_camera`` or
-                ``camera_to_world``) and ``axes`` (``opencv`` or ``opengl``).
-            unit_scale: metres per caller unit (translations and the returned depth are in
-                caller units).
-            working_resolution: (H, W) multiples of 32; default: the model's training pixel
-                count at the source's aspect ratio.
-        """
+    def prepare(self, query: DepthQuery) -> PreparedInput:
+        """Validate and convert one request to network inputs at the working resolution."""
         started = time.perf_counter()
+        source, references, poses = query.source, query.references, query.poses
         if self.multi_view and not references:
             raise InputError("references", "this model needs at least one reference image")
         if len(references) > self.options.max_references:
@@ -190,7 +190,7 @@ class DepthEngine:
         images = [as_float_rgb(source, "source", None)]
         images += [as_float_rgb(r, "references", i) for i, r in enumerate(references)]
         views = len(images)
-        k = as_per_view_intrinsics(intrinsics, views)
+        k = as_per_view_intrinsics(query.intrinsics, views)
         validate_intrinsics(k)
         p = np.asarray(poses, dtype=np.float64)
         if p.ndim != 3 or p.shape[0] != views:
@@ -198,12 +198,12 @@ class DepthEngine:
                 "poses",
                 f"expected one 4x4 pose per view ({views}, source first), got {list(p.shape)}",
             )
-        world_to_camera = to_world_to_camera(p, pose_convention, axes, unit_scale)
+        world_to_camera = to_world_to_camera(p, query.pose_convention, query.axes, query.unit_scale)
         per_metre = DEPTH_UNITS[self.metadata.depth_unit]
         world_to_camera[:, :3, 3] *= per_metre
         size = (
-            check_working_resolution(working_resolution)
-            if working_resolution is not None
+            check_working_resolution(query.working_resolution)
+            if query.working_resolution is not None
             else default_working_resolution(
                 images[0].shape[:2], int(np.prod(self.metadata.training_resolution))
             )
@@ -223,7 +223,7 @@ class DepthEngine:
             feed=feed,
             source_size=images[0].shape[:2],
             working_resolution=size,
-            depth_scale=1.0 / (per_metre * unit_scale),
+            depth_scale=1.0 / (per_metre * query.unit_scale),
             timings={"preprocess": time.perf_counter() - started},
         )
 
@@ -261,28 +261,9 @@ class DepthEngine:
         result.timings["postprocess"] = time.perf_counter() - started
         return result
 
-    def estimate(
-        self,
-        source: np.ndarray,
-        references: list[np.ndarray],
-        intrinsics: np.ndarray,
-        poses: np.ndarray,
-        pose_convention: PoseConvention,
-        axes: Axes = "opencv",
-        unit_scale: float = 1.0,
-        working_resolution: tuple[int, int] | None = None,
-    ) -> DepthMaps:
-        """Depth of one request: :meth:`prepare` (same arguments), :meth:`infer`, :meth:`finish`."""
-        item = self.prepare(
-            source,
-            references,
-            intrinsics,
-            poses,
-            pose_convention,
-            axes,
-            unit_scale,
-            working_resolution,
-        )
+    def estimate(self, query: DepthQuery) -> DepthMaps:
+        """Depth of one request: :meth:`prepare`, :meth:`infer`, :meth:`finish`."""
+        item = self.prepare(query)
         return self.finish(item, self.infer([item])[0])
 
 

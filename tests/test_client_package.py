@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from service.engine import DepthEngine, EngineOptions
+from service.engine import DepthEngine, DepthQuery, EngineOptions
 
 from fixtures import example_views
 
@@ -21,7 +21,14 @@ def test_client_alone(tmp_path: Path, exported_models) -> None:
     f = example_views()
     images = list(f["images"])
     expected = engine.estimate(
-        images[0], images[1:], f["K"], f["poses"], "camera_to_world", working_resolution=(96, 128)
+        DepthQuery(
+            images[0],
+            images[1:],
+            f["K"],
+            f["poses"],
+            "camera_to_world",
+            working_resolution=(96, 128),
+        )
     )
     np.savez(tmp_path / "expected.npz", depth=expected.depth, confidence=expected.confidence)
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mvs2d_contract import ContractError, InputError, invert_rigid
-from service.engine import DepthEngine, EngineOptions
+from service.engine import DepthEngine, DepthQuery, EngineOptions
 
 from fixtures import example_views, golden, needs_shared, sensitivity
 
@@ -31,7 +31,9 @@ def frames() -> dict:
 
 def run(engine: DepthEngine, frames: dict, poses: np.ndarray, convention: str, **kwargs):
     images = frames["images"]
-    return engine.estimate(images[0], list(images[1:]), frames["K"], poses, convention, **kwargs)
+    return engine.estimate(
+        DepthQuery(images[0], list(images[1:]), frames["K"], poses, convention, **kwargs)
+    )
 
 
 @needs_shared
@@ -40,12 +42,14 @@ def test_the_engine_reproduces_the_golden(official_models) -> None:
     engine = DepthEngine(official_models("scannet"), EngineOptions(warmup=False))
     images = g["images"]
     result = engine.estimate(
-        images[0],
-        list(images[1:]),
-        g["K"],
-        g["poses_fed"],
-        "world_to_camera",
-        working_resolution=(96, 128),
+        DepthQuery(
+            images[0],
+            list(images[1:]),
+            g["K"],
+            g["poses_fed"],
+            "world_to_camera",
+            working_resolution=(96, 128),
+        )
     )
     assert (
         np.abs(result.depth - g["depth"]).max()
@@ -91,7 +95,9 @@ def test_any_image_size_comes_back_at_that_size(engine: DepthEngine, frames: dic
     odd = cv2.resize(images[0], (741, 500), interpolation=cv2.INTER_AREA)
     k_odd = frames["K"] * [[741 / 640], [500 / 480], [1]]
     k = np.stack([k_odd, frames["K"], frames["K"]])
-    result = engine.estimate(odd, list(images[1:]), k, frames["poses"], "world_to_camera")
+    result = engine.estimate(
+        DepthQuery(odd, list(images[1:]), k, frames["poses"], "world_to_camera")
+    )
     assert result.depth.shape == (500, 741) and result.confidence.shape == (500, 741)
     assert result.working_resolution[0] % 32 == 0 and result.working_resolution[1] % 32 == 0
     assert np.isfinite(result.depth).all()
@@ -101,21 +107,30 @@ def test_any_image_size_comes_back_at_that_size(engine: DepthEngine, frames: dic
 def test_bad_inputs_name_the_field(engine: DepthEngine, frames: dict) -> None:
     images, k, poses = frames["images"], frames["K"], frames["poses"]
     with pytest.raises(InputError, match=r"poses: expected one 4x4 pose per view \(3"):
-        engine.estimate(images[0], list(images[1:]), k, poses[:2], "world_to_camera")
+        engine.estimate(DepthQuery(images[0], list(images[1:]), k, poses[:2], "world_to_camera"))
     with pytest.raises(InputError, match=r"references: this model needs at least one"):
-        engine.estimate(images[0], [], k, poses[:1], "world_to_camera")
+        engine.estimate(DepthQuery(images[0], [], k, poses[:1], "world_to_camera"))
     with pytest.raises(InputError, match=r"references\[1\]: expected an \[h, w, 3\]"):
-        engine.estimate(images[0], [images[1], images[2][..., :2]], k, poses, "world_to_camera")
+        engine.estimate(
+            DepthQuery(images[0], [images[1], images[2][..., :2]], k, poses, "world_to_camera")
+        )
     with pytest.raises(
         InputError, match=r"working_resolution: height 100 must be a multiple of 32"
     ):
         engine.estimate(
-            images[0], list(images[1:]), k, poses, "world_to_camera", working_resolution=(100, 128)
+            DepthQuery(
+                images[0],
+                list(images[1:]),
+                k,
+                poses,
+                "world_to_camera",
+                working_resolution=(100, 128),
+            )
         )
     bad_pose = poses.copy()
     bad_pose[2, :3, :3] *= 2
     with pytest.raises(InputError, match=r"poses\[2\]: rotation is not orthonormal"):
-        engine.estimate(images[0], list(images[1:]), k, bad_pose, "world_to_camera")
+        engine.estimate(DepthQuery(images[0], list(images[1:]), k, bad_pose, "world_to_camera"))
 
 
 def test_models_that_break_the_contract_are_refused(tmp_path: Path, exported_models) -> None:
@@ -144,11 +159,11 @@ def test_the_engine_runs_without_torch(exported_models, frames: dict, tmp_path: 
                     raise ImportError("torch is not installed here")
         sys.meta_path.insert(0, NoTorch())
         import numpy as np
-        from service.engine import DepthEngine
+        from service.engine import DepthEngine, DepthQuery
         f = np.load({str(tmp_path / "frames.npz")!r})
         engine = DepthEngine({str(exported_models("scannet"))!r})
         images = f["images"]
-        r = engine.estimate(images[0], list(images[1:]), f["K"], f["poses"], "world_to_camera")
+        r = engine.estimate(DepthQuery(images[0], list(images[1:]), f["K"], f["poses"], "world_to_camera"))
         assert "torch" not in sys.modules
         print("depth", r.depth.shape, float(np.median(r.depth)))
         """

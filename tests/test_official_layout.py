@@ -3,14 +3,19 @@
 import pytest
 import torch
 
-from model_export import MVS2D, get_config, load_official_checkpoint
+from model_export import MVS2D, config, get_config, load_official_checkpoint
 from model_export.official import convert_official_state_dict, official_module_keys
 
 from fixtures import deterministic_official_state_dict, layouts, needs_shared
 
 pytestmark = needs_shared
 
-VARIANTS = [name for name in layouts() if not name.startswith("_")]
+VARIANTS = sorted(config.VARIANTS)
+"""Ours; the fixture's layouts must be exactly these (checked below)."""
+
+
+def test_the_fixture_has_a_layout_for_each_of_our_variants() -> None:
+    assert sorted(name for name in layouts() if not name.startswith("_")) == VARIANTS
 
 
 @pytest.mark.parametrize("variant", VARIANTS)

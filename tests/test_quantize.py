@@ -6,7 +6,7 @@ import numpy as np
 import onnx
 
 from model_export.quantize import quantize_int8
-from service.engine import DepthEngine, EngineOptions
+from service.engine import DepthEngine, DepthQuery, EngineOptions
 
 from fixtures import example_views
 
@@ -24,12 +24,14 @@ def test_int8_twin(tmp_path: Path, exported_models) -> None:
     f = example_views()
     images = f["images"]
     result = engine.estimate(
-        images[0],
-        list(images[1:]),
-        f["K"],
-        f["poses"],
-        "camera_to_world",
-        working_resolution=(96, 128),
+        DepthQuery(
+            images[0],
+            list(images[1:]),
+            f["K"],
+            f["poses"],
+            "camera_to_world",
+            working_resolution=(96, 128),
+        )
     )
     assert result.depth.shape == (480, 640) and np.isfinite(result.depth).all()
     assert out.stat().st_size < 0.4 * exported_models("scannet").stat().st_size

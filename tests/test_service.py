@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from live_server import running_server
 
-from service.engine import DepthEngine, EngineOptions
+from service.engine import DepthEngine, DepthQuery, EngineOptions
 
 from fixtures import example_views
 
@@ -61,7 +61,14 @@ def in_process(exported_models):
     ]
     f = example_views()
     return engine.estimate(
-        images[0], images[1:], f["K"], f["poses"], "camera_to_world", working_resolution=(96, 128)
+        DepthQuery(
+            images[0],
+            images[1:],
+            f["K"],
+            f["poses"],
+            "camera_to_world",
+            working_resolution=(96, 128),
+        )
     )
 
 

@@ -7,6 +7,7 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 
+from service.engine import DepthQuery
 from service.openapi import DEPTH_REQUEST, DEPTH_RESPONSES
 from service.parsing import camera_arrays, decode_views, parse_depth_request
 from service.problems import busy, timed_out
@@ -41,8 +42,7 @@ async def depth(
     )
     output_format = choose_format(format, options.format, request.headers.get("accept"))
     intrinsics, poses = camera_arrays(options)
-    item = await run_in_threadpool(
-        engine.prepare,
+    query = DepthQuery(
         images[0],
         images[1:],
         intrinsics,
@@ -52,6 +52,7 @@ async def depth(
         options.unit_scale,
         options.working_resolution,
     )
+    item = await run_in_threadpool(engine.prepare, query)
     item.timings["decode"] = time.perf_counter() - started - item.timings["preprocess"]
     try:
         outputs = await queue.submit(
