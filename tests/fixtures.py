@@ -159,6 +159,16 @@ def scannet_frames(frame_ids: tuple[int, ...] = (2, 3, 4)) -> dict[str, np.ndarr
     }
 
 
+def example_query(**options: object) -> "DepthQuery":  # noqa: F821
+    """Depth of the sample scene's view 000000 from views 000001 and 000002, as the engine takes
+    it (``options``: axes, unit_scale, working_resolution)."""
+    from service.engine import DepthQuery
+
+    f = example_views()
+    images = list(f["images"])
+    return DepthQuery(images[0], images[1:], f["K"], f["poses"], "camera_to_world", **options)
+
+
 def example_views(frame_ids: tuple[int, ...] = (0, 1, 2)) -> dict[str, np.ndarray]:
     """The shipped sample scene: ``images`` [V, 480, 640, 3] uint8 RGB, ``jpegs`` (the files'
     bytes), ``poses`` [V, 4, 4] camera-to-world (as its files store them), ``K`` [3, 3],

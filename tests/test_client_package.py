@@ -8,9 +8,9 @@ from pathlib import Path
 
 import numpy as np
 
-from service.engine import DepthEngine, DepthQuery, EngineOptions
+from service.engine import DepthEngine, EngineOptions
 
-from fixtures import example_views
+from fixtures import example_query
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -18,18 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_client_alone(tmp_path: Path, exported_models) -> None:
     model = exported_models("scannet")
     engine = DepthEngine(model, EngineOptions(intra_op_threads=2))
-    f = example_views()
-    images = list(f["images"])
-    expected = engine.estimate(
-        DepthQuery(
-            images[0],
-            images[1:],
-            f["K"],
-            f["poses"],
-            "camera_to_world",
-            working_resolution=(96, 128),
-        )
-    )
+    expected = engine.estimate(example_query(working_resolution=(96, 128)))
     np.savez(tmp_path / "expected.npz", depth=expected.depth, confidence=expected.confidence)
 
     environment = tmp_path / "client-env"

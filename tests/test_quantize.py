@@ -6,9 +6,9 @@ import numpy as np
 import onnx
 
 from model_export.quantize import quantize_int8
-from service.engine import DepthEngine, DepthQuery, EngineOptions
+from service.engine import DepthEngine, EngineOptions
 
-from fixtures import example_views
+from fixtures import example_query
 
 
 def test_int8_twin(tmp_path: Path, exported_models) -> None:
@@ -21,17 +21,6 @@ def test_int8_twin(tmp_path: Path, exported_models) -> None:
     assert len(int8_weights) > 50  # every convolution's weights are stored as int8
     engine = DepthEngine(out, EngineOptions(warmup=False))
     assert "int8 QDQ" in engine.metadata.weights and engine.metadata.variant == "scannet"
-    f = example_views()
-    images = f["images"]
-    result = engine.estimate(
-        DepthQuery(
-            images[0],
-            list(images[1:]),
-            f["K"],
-            f["poses"],
-            "camera_to_world",
-            working_resolution=(96, 128),
-        )
-    )
+    result = engine.estimate(example_query(working_resolution=(96, 128)))
     assert result.depth.shape == (480, 640) and np.isfinite(result.depth).all()
     assert out.stat().st_size < 0.4 * exported_models("scannet").stat().st_size

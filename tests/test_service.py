@@ -17,9 +17,9 @@ import numpy as np
 import pytest
 from live_server import running_server
 
-from service.engine import DepthEngine, DepthQuery, EngineOptions
+from service.engine import DepthEngine, EngineOptions
 
-from fixtures import example_views
+from fixtures import example_query, example_views
 
 
 def jpeg_bytes() -> list[bytes]:
@@ -55,21 +55,7 @@ def server(exported_models):
 @pytest.fixture(scope="module")
 def in_process(exported_models):
     engine = DepthEngine(exported_models("scannet"), EngineOptions(intra_op_threads=2))
-    images = [
-        cv2.cvtColor(cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-        for b in jpeg_bytes()
-    ]
-    f = example_views()
-    return engine.estimate(
-        DepthQuery(
-            images[0],
-            images[1:],
-            f["K"],
-            f["poses"],
-            "camera_to_world",
-            working_resolution=(96, 128),
-        )
-    )
+    return engine.estimate(example_query(working_resolution=(96, 128)))
 
 
 def test_depth_equals_the_engine_in_every_format(server, in_process) -> None:
