@@ -21,8 +21,6 @@ from dataclasses import dataclass, field
 
 from service.engine import DepthEngine, PreparedInput
 
-DROP_REASONS = ("timeout", "disconnected", "cancelled")
-
 
 class QueueFull(Exception):
     """No room in the queue: retry later."""
@@ -38,7 +36,8 @@ class _Job:
     future: asyncio.Future
     enqueued: float = field(default_factory=time.perf_counter)
     abandoned: str | None = None
-    """Why the caller stopped waiting (one of :data:`DROP_REASONS`), None while it waits."""
+    """Why the caller stopped waiting (``timeout``, ``disconnected`` or ``cancelled``: the server
+    is stopping), None while it waits."""
 
     def abandon(self, reason: str) -> None:
         self.abandoned = reason

@@ -16,6 +16,10 @@ import numpy as np
 import pytest
 import torch
 
+from model_export.config import get_config
+from model_export.mvs2d import MVS2D
+from service.engine import DepthQuery
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("MVS2D_SHARED", ROOT.parent / "shared"))
 OFFICIAL = SHARED / "fixtures" / "official"
@@ -70,13 +74,10 @@ def deterministic_official_state_dict(variant: str, gain: float = 2.2, quad: flo
     return _formula_state_dict(entries, fixed, gain, quad)
 
 
-def deterministic_model(variant: str, gain: float = 2.2) -> "MVS2D":  # noqa: F821
+def deterministic_model(variant: str, gain: float = 2.2) -> MVS2D:
     """Our network of ``variant`` with the fixture's weight formula applied to our own parameter
     names (so it needs no external fixture), in eval mode. Its depth hypotheses and anchors are
     the network's own."""
-    from model_export.config import get_config
-    from model_export.mvs2d import MVS2D
-
     model = MVS2D(get_config(variant))
     own = model.state_dict()
     fixed = {name: own[name].double().numpy() for name in ("depth_hypotheses", "depth_anchors")}
@@ -159,11 +160,9 @@ def scannet_frames(frame_ids: tuple[int, ...] = (2, 3, 4)) -> dict[str, np.ndarr
     }
 
 
-def example_query(**options: object) -> "DepthQuery":  # noqa: F821
+def example_query(**options: object) -> DepthQuery:
     """Depth of the sample scene's view 000000 from views 000001 and 000002, as the engine takes
     it (``options``: axes, unit_scale, working_resolution)."""
-    from service.engine import DepthQuery
-
     f = example_views()
     images = list(f["images"])
     return DepthQuery(images[0], images[1:], f["K"], f["poses"], "camera_to_world", **options)

@@ -29,8 +29,9 @@ def cpu_has_bf16_matmul(cpuinfo: Path = CPUINFO) -> bool:
     False where unreadable).
 
     ``torch.backends.cpu.get_cpu_capability()`` names only the vector width ("AVX512"), which
-    does not tell. On this project's 2-core machines bf16 autocast trains 1.7x faster than fp32
-    on AVX512-BF16 (AMD EPYC; benchmarks/train_precision.py) and about 2.3x on AMX (Intel).
+    does not tell. On this project's 2-core machines bf16 autocast trained 1.7x faster than fp32
+    on AVX512-BF16 (AMD EPYC; benchmarks/train_precision.py) and, by an earlier session's
+    measurement, about 2.3x on AMX (Intel).
     """
     try:
         text = cpuinfo.read_text()
