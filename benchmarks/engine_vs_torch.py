@@ -37,7 +37,8 @@ def child(
 
     sys.path.insert(0, str(ROOT))
     from model_export.export import random_inputs
-    from mvs2d_contract.onnx_io import INPUTS
+    from model_export.validation import read_metadata
+    from mvs2d_contract.onnx_io import graph_feed
 
     inputs = random_inputs(refs, height, width, seed=0)
     if backend == "onnxruntime":
@@ -47,7 +48,7 @@ def child(
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
         session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
-        feed = dict(zip(INPUTS, inputs, strict=True))
+        feed = graph_feed(read_metadata(Path(model)), *inputs)
         run = lambda: session.run(None, feed)  # noqa: E731
         flops = None
     else:

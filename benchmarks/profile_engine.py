@@ -22,7 +22,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from engine_vs_torch import _export_deterministic  # noqa: E402
 
 from model_export.export import random_inputs  # noqa: E402
-from mvs2d_contract.onnx_io import INPUTS  # noqa: E402
+from model_export.validation import read_metadata  # noqa: E402
+from mvs2d_contract.onnx_io import graph_feed  # noqa: E402
 
 
 def session(
@@ -66,7 +67,8 @@ def main() -> None:
         model = args.model or str(Path(folder) / "m.onnx")
         if not args.model:
             _export_deterministic(model)
-        feed = dict(zip(INPUTS, random_inputs(args.refs, *args.size, seed=0), strict=True))
+        metadata = read_metadata(Path(model))
+        feed = graph_feed(metadata, *random_inputs(args.refs, *args.size, seed=0))
         height, width = args.size
         print(f"session options at {height}x{width} N={args.refs}, {args.threads} threads:")
         base = None

@@ -12,7 +12,7 @@ import math
 import torch
 from torch import nn
 
-from model_export.epipolar import project_to_references, sample_references
+from model_export.epipolar import sample_references
 
 INSIDE, OUTSIDE = 0, 1
 """Rows of the mask code table."""
@@ -82,18 +82,17 @@ class EpipolarAttention(nn.Module):
         self,
         encoder_feature: torch.Tensor,
         matching_features: torch.Tensor,
-        k_views: torch.Tensor,
-        ref_from_source: torch.Tensor,
-        hypotheses: torch.Tensor,
+        grid: torch.Tensor,
+        outside: torch.Tensor,
     ) -> torch.Tensor:
         """Fuse one stage.
 
         Args:
             encoder_feature: [B, C, h, w] the source image's depth-encoder feature.
             matching_features: [B, N+1, C, h, w] feature-extractor maps, source first.
-            k_views: [B, N+1, 3, 3] intrinsics at this stage's stride, source first.
-            ref_from_source: [B, N, 4, 4].
-            hypotheses: [D] depths, far to near.
+            grid: [B, N, D, h, w, 2] normalised sample positions of the D hypotheses (far to
+                near) in each reference map (``mvs2d_contract.sampling.epipolar_sampling``).
+            outside: [B, N, D, h, w] bool, hypotheses outside a reference image or behind it.
         Returns:
             [B, C, h, w] fused depth-encoder feature.
         """
@@ -105,14 +104,6 @@ class EpipolarAttention(nn.Module):
         query = self.query(source_feature)  # [B, c, h, w]
         keys = self.key(references.flatten(0, 1))
         keys = keys.reshape(batch, views, keys.shape[1], height, width)  # [B, N, c, h, w]
-        grid, outside = project_to_references(
-            k_views[:, 0],
-            k_views[:, 1:],
-            ref_from_source,
-            hypotheses.reshape(1, -1, 1, 1),
-            (height, width),
-            (height, width),
-        )
         sampled = sample_references(keys, grid)  # [B, N, c, D, h, w]
         logits = (query.unsqueeze(1).unsqueeze(3) * sampled).sum(2) * self.scale  # [B, N, D, h, w]
         weights = logits.softmax(dim=2)

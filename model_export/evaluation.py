@@ -26,6 +26,8 @@ from model_export.mvs2d import MVS2D, inverse_depth_range
 from model_export.official import load_official_checkpoint
 from model_export.plane_sweep import plane_sweep_depth
 from mvs2d_contract import POSE_CONVENTIONS, scale_intrinsics, to_world_to_camera
+from mvs2d_contract.onnx_io import ModelMetadata, graph_feed
+from mvs2d_contract.runtime import ExecutionPath, create_session, session_options
 
 
 @dataclass
@@ -90,6 +92,20 @@ def network_predictor(model: MVS2D) -> Predictor:
     def predict(*inputs: torch.Tensor) -> torch.Tensor:
         with torch.inference_mode():
             return model(*inputs)["depth"]
+
+    return predict
+
+
+def onnx_predictor(path: Path, execution: ExecutionPath, threads: int = 0) -> Predictor:
+    """An exported model run by onnxruntime on ``execution`` (as the service runs it: the grids
+    built in float64 from the cameras, ``mvs2d_contract.runtime``'s session)."""
+    session = create_session(str(path), execution, session_options(execution, threads))
+    metadata = ModelMetadata.from_props(dict(session.get_modelmeta().custom_metadata_map))
+
+    def predict(*inputs: torch.Tensor) -> torch.Tensor:
+        arrays = tuple(np.ascontiguousarray(t.numpy()) for t in inputs)
+        depth = session.run(["depth"], graph_feed(metadata, *arrays))[0]
+        return torch.from_numpy(depth)
 
     return predict
 

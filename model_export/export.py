@@ -22,7 +22,15 @@ from model_export.checkpoint import CheckpointError, load_checkpoint, read_check
 from model_export.config import VARIANTS
 from model_export.mvs2d import MVS2D
 from model_export.official import load_official_checkpoint
-from mvs2d_contract.onnx_io import DEPTH_UNITS, INPUTS, ModelMetadata, output_names
+from model_export.resnet import STAGE_STRIDES
+from mvs2d_contract.onnx_io import (
+    DEPTH_UNITS,
+    ModelMetadata,
+    graph_feed,
+    input_ranks,
+    output_names,
+    sampling_names,
+)
 
 OPSET = 17
 VERIFY_CASES: tuple[tuple[int, int, int], ...] = (
@@ -52,17 +60,14 @@ class _Exported(nn.Module):
         self.model = model
 
     def forward(
-        self,
-        source: torch.Tensor,
-        references: torch.Tensor,
-        intrinsics: torch.Tensor,
-        ref_from_source: torch.Tensor,
+        self, source: torch.Tensor, references: torch.Tensor, *sampling: torch.Tensor
     ) -> tuple[torch.Tensor, ...]:
-        out = self.model(source, references, intrinsics, ref_from_source)
+        out = self.model.forward_sampled(source, references, list(sampling))
         return tuple(out[name] for name in output_names(self.model.config.confidence_head))
 
 
 def model_metadata(model: MVS2D, training_data: str, weights: str) -> ModelMetadata:
+    """What the exported file says about ``model`` (no validation recorded yet)."""
     c = model.config
     return ModelMetadata(
         variant=c.variant,
@@ -76,6 +81,8 @@ def model_metadata(model: MVS2D, training_data: str, weights: str) -> ModelMetad
         training_data=training_data,
         weights=weights,
         outputs=output_names(c.confidence_head),
+        attention_strides=tuple(STAGE_STRIDES[name] for name in c.attention_layers),
+        hypotheses=tuple(float(v) for v in model.depth_hypotheses.float()),
     )
 
 
@@ -137,13 +144,15 @@ def export_onnx(
     """
     model = copy.deepcopy(model).float().eval()
     names = output_names(model.config.confidence_head)
-    example = tuple(torch.from_numpy(x) for x in random_inputs(2, 64, 96, seed=0))
+    inputs = list(input_ranks(metadata.attention_layers))
+    example = graph_feed(metadata, *random_inputs(2, 64, 96, seed=0))
     axes = {
         "source": {0: "batch", 2: "height", 3: "width"},
         "references": {0: "batch", 1: "references", 3: "height", 4: "width"},
-        "intrinsics": {0: "batch", 1: "views"},
-        "ref_from_source": {0: "batch", 1: "references"},
     }
+    for stage, stride in zip(metadata.attention_layers, metadata.attention_strides, strict=True):
+        stage_axes = {0: "batch", 1: "references", 3: f"height_{stride}", 4: f"width_{stride}"}
+        axes.update(dict.fromkeys(sampling_names(stage), stage_axes))
     axes.update({name: {0: "batch", 2: "height", 3: "width"} for name in names})
     with tempfile.TemporaryDirectory() as folder, warnings.catch_warnings():
         # Known and harmless: the TorchScript exporter is "legacy" (the dynamo one does not take
@@ -154,11 +163,11 @@ def export_onnx(
         traced = Path(folder) / "model.onnx"
         torch.onnx.export(
             _Exported(model).eval(),
-            example,
+            tuple(torch.from_numpy(example[name]) for name in inputs),
             str(traced),
             dynamo=False,
             opset_version=OPSET,
-            input_names=list(INPUTS),
+            input_names=inputs,
             output_names=list(names),
             dynamic_axes=axes,
             # With fp16 storage, keep batch norms as nodes: folded into the convolutions first,
@@ -189,14 +198,13 @@ def verify_onnx(model: MVS2D, path: Path, threads: int = 0) -> float:
     options.intra_op_num_threads = threads
     session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
     names = output_names(model.config.confidence_head)
-    graph_inputs = [i.name for i in session.get_inputs()]
+    metadata = model_metadata(model, "", "")
     unit = DEPTH_UNITS[model.config.depth_unit]
     span = model.config.max_depth - model.config.min_depth
     worst = 0.0
     for seed, (references, height, width) in enumerate(VERIFY_CASES):
         inputs = random_inputs(references, height, width, seed=seed + 1, unit=unit)
-        feed = {k: v for k, v in zip(INPUTS, inputs, strict=True) if k in graph_inputs}
-        ours = session.run(list(names), feed)
+        ours = session.run(list(names), graph_feed(metadata, *inputs))
         with torch.inference_mode():
             theirs = model(*(torch.from_numpy(x) for x in inputs))
         for name, value in zip(names, ours, strict=True):
@@ -245,11 +253,30 @@ def main(argv: list[str] | None = None) -> int:
         help="also write an int8 (QDQ) twin here (experimental: check its accuracy first)",
     )
     parser.add_argument(
+        "--validation-scenes",
+        type=int,
+        default=8,
+        metavar="N",
+        help="rendered scenes per size on which reduced precisions are measured against fp32 "
+        "and recorded in the model (0: record none, so serving never picks one by itself)",
+    )
+    parser.add_argument(
+        "--validation-frames",
+        type=Path,
+        action="append",
+        default=[],
+        metavar="FOLDER",
+        help="also measure on a ScanNet-style folder (frames 2, 3, 4; repeatable)",
+    )
+    parser.add_argument(
         "--fp16-weights",
         action="store_true",
         help="store weights as fp16 (half the file; computes in fp32)",
     )
     args = parser.parse_args(argv)
+    for folder in args.validation_frames:
+        if not all((folder / kind).is_dir() for kind in ("rgb", "depth", "pose")):
+            parser.error(f"--validation-frames {folder}: not a folder with rgb/, depth/, pose/")
     try:
         if args.official_checkpoint:
             if not args.variant:
@@ -277,9 +304,29 @@ def main(argv: list[str] | None = None) -> int:
         args.out.unlink()
         return 1
     print(f"wrote {args.out}: verified against PyTorch, worst {worst:.2e} of the depth range")
+    outputs = [args.out]
     if args.int8:
         from model_export.quantize import quantize_int8
 
         quantize_int8(args.out, args.int8, model.config.training_resolution)
-        print(f"wrote {args.int8}: int8 twin (check it with benchmarks/quantize_int8.py)")
+        print(f"wrote {args.int8}: int8 twin")
+        outputs.append(args.int8)
+    if args.validation_scenes or args.validation_frames:
+        for path in outputs:
+            _record_validation(args.out, path, args.validation_scenes, args.validation_frames)
     return 0
+
+
+def _record_validation(reference: Path, candidate: Path, scenes: int, frames: list[Path]) -> None:
+    """Measure ``candidate``'s reduced precisions against ``reference`` and record them in it."""
+    from model_export.validation import validate_precisions, write_validation
+
+    records, skipped = validate_precisions(reference, candidate, scenes, frames)
+    write_validation(candidate, records)
+    for path, record in records.items():
+        print(
+            f"{candidate}: {path} AbsRel {record['absrel_fp32']:.4f} (fp32) -> "
+            f"{record['absrel']:.4f}, change {record['absrel_change']:+.2%} (worst data set)"
+        )
+    for line in skipped:
+        print(f"{candidate}: {line}")

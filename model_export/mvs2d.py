@@ -10,8 +10,8 @@ from torch import nn
 from model_export.attention import EpipolarAttention
 from model_export.config import MVS2DConfig
 from model_export.decoder import DepthDecoder, DepthRegressor, FeatureUNet, Refinement
-from model_export.epipolar import intrinsics_at_stride
 from model_export.resnet import STAGE_CHANNELS, STAGE_STRIDES, STAGES, ResNet18
+from mvs2d_contract.onnx_io import sampling_feed
 
 DEPTH_FEATURES = 256
 """Channels of the depth features fed to the regressor and the refinement."""
@@ -88,7 +88,39 @@ class MVS2D(nn.Module):
             ``confidence_window`` anchors of the expected one); with the confidence head also
             ``uncertainty`` [B, 1, H, W] (Laplacian scale, depth units) and ``log_uncertainty``.
         """
-        skips = self._encode(source, references, intrinsics, ref_from_source)
+        sampling = self.sampling(intrinsics, ref_from_source, tuple(source.shape[-2:]))
+        return self.forward_sampled(source, references, sampling)
+
+    def sampling(
+        self,
+        intrinsics: torch.Tensor,
+        ref_from_source: torch.Tensor,
+        image_size: tuple[int, int],
+    ) -> list[torch.Tensor]:
+        """The epipolar grids and outside masks of every attention stage, computed in float64 by
+        ``mvs2d_contract.onnx_io.sampling_feed`` from this model's own hypotheses (no gradient flows: they
+        depend on the cameras only).
+
+        Returns:
+            [grid, outside] per stage in ``attention_layers`` order: grid [B, N, D, h, w, 2]
+            float32, outside [B, N, D, h, w] bool, on the intrinsics' device.
+        """
+        feed = sampling_feed(
+            tuple(self.attention),
+            tuple(STAGE_STRIDES[name] for name in self.attention),
+            self.depth_hypotheses.detach().cpu().double().numpy(),
+            intrinsics.detach().cpu().double().numpy(),
+            ref_from_source.detach().cpu().double().numpy(),
+            image_size,
+        )
+        return [torch.from_numpy(v).to(intrinsics.device) for v in feed.values()]
+
+    def forward_sampled(
+        self, source: torch.Tensor, references: torch.Tensor, sampling: list[torch.Tensor]
+    ) -> dict[str, torch.Tensor]:
+        """:meth:`forward` with the geometry already turned into ``sampling`` (see
+        :meth:`sampling`): what the ONNX graph computes."""
+        skips = self._encode(source, references, sampling)
         features = self.unet(self.decoder(skips))  # [B, 256 (+1), H/4, W/4]
         depth_features = features[:, :DEPTH_FEATURES]
         coarse, weights, total = self.depth_regressor(depth_features, self.depth_anchors)
@@ -104,11 +136,7 @@ class MVS2D(nn.Module):
         return outputs
 
     def _encode(
-        self,
-        source: torch.Tensor,
-        references: torch.Tensor,
-        intrinsics: torch.Tensor,
-        ref_from_source: torch.Tensor,
+        self, source: torch.Tensor, references: torch.Tensor, sampling: list[torch.Tensor]
     ) -> dict[str, torch.Tensor]:
         """The depth encoder's skips (``stem``, ``layer1``..``layer4``), fused where configured."""
         encoder = self.depth_encoder
@@ -119,19 +147,16 @@ class MVS2D(nn.Module):
         if self.feature_extractor is not None:
             all_views = torch.cat([source.unsqueeze(1), references], dim=1).flatten(0, 1)
             matching = self.feature_extractor.stem(all_views)  # [B*(N+1), 64, H/2, W/2]
+        stage_sampling = dict(
+            zip(self.attention, zip(sampling[::2], sampling[1::2], strict=True), strict=True)
+        )
         for name in STAGES:
             x = encoder.stage(name, x)
             if matching is not None and name in self.feature_extractor.stages:
                 matching = self.feature_extractor.stage(name, matching)
             if name in self.attention:
                 stage_maps = matching.reshape(batch, views, *matching.shape[1:])
-                x = self.attention[name](
-                    x,
-                    stage_maps,
-                    intrinsics_at_stride(intrinsics, STAGE_STRIDES[name]),
-                    ref_from_source,
-                    self.depth_hypotheses,
-                )
+                x = self.attention[name](x, stage_maps, *stage_sampling[name])
             skips[name] = x
         return skips
 

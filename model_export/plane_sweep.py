@@ -9,7 +9,7 @@ that see the pixel; each pixel takes the best-scoring depth.
 import torch
 import torch.nn.functional as F
 
-from model_export.epipolar import project_to_references, sample_references
+from model_export.epipolar import warp_references
 
 WINDOW = 7
 
@@ -46,20 +46,13 @@ def plane_sweep_depth(
     best_score = torch.full((batch, 1, height, width), -2.0)
     best_depth = torch.zeros(batch, 1, height, width)
     for depth in hypotheses:
-        plane = depth.reshape(1, 1, 1, 1)
-        grid, outside = project_to_references(
-            intrinsics[:, 0],
-            intrinsics[:, 1:],
-            ref_from_source,
-            plane,
-            (height, width),
-            (height, width),
-        )
-        warped = sample_references(reference_grey, grid)[:, :, :, 0]  # [B, N, 1, H, W]
+        warped, outside = warp_references(
+            reference_grey, intrinsics, ref_from_source, depth.reshape(1, 1, 1, 1)
+        )  # [B, N, 1, H, W], [B, N, H, W]
         scores = _zncc(
             source_grey.unsqueeze(1).expand_as(warped).flatten(0, 1), warped.flatten(0, 1), window
         ).reshape(batch, views, 1, height, width)
-        seen = (~outside[:, :, 0]).unsqueeze(2).float()
+        seen = (~outside).unsqueeze(2).float()
         score = (scores * seen).sum(1) / seen.sum(1).clamp_min(1)
         score = torch.where(seen.sum(1) > 0, score, torch.full_like(score, -2.0))
         better = score > best_score

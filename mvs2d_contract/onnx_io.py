@@ -3,28 +3,54 @@
 This is the only description of what passes from training (``model_export.export`` writes it) to
 serving (``service.engine`` reads it); both sides test against it.
 
-Inputs (float32; B, N, H, W dynamic; H and W multiples of :data:`SIZE_MULTIPLE`):
-``source`` [B, 3, H, W] RGB in [0, 1]; ``references`` [B, N, 3, H, W]; ``intrinsics``
-[B, N+1, 3, 3] pixels at H x W, source first; ``ref_from_source`` [B, N, 4, 4] in the model's
-depth unit. Outputs: ``depth`` [B, 1, H, W] in the depth unit; ``confidence`` [B, 1, H, W] in
-[0, 1]; ``uncertainty`` [B, 1, H, W] (depth unit) where the model has the head. A model with no
-attention layers (the ``mono`` ablation) ignores the cameras and references, and its graph has the
-``source`` input only.
+Format 2. The epipolar geometry is not in the graph: the caller computes it in float64 with
+``mvs2d_contract.sampling.epipolar_sampling`` from the metadata's ``hypotheses`` and
+``attention_strides``, so that a reduced-precision runtime (bf16, int8) cannot lose it.
+
+Inputs (B, N, H, W dynamic; H and W multiples of :data:`SIZE_MULTIPLE`):
+``source`` [B, 3, H, W] float32 RGB in [0, 1]; ``references`` [B, N, 3, H, W] float32; then, for
+each attention stage (``attention_layers`` order, stride s), ``grid_<stage>``
+[B, N, D, H/s, W/s, 2] float32 and ``outside_<stage>`` [B, N, D, H/s, W/s] bool. Outputs:
+``depth`` [B, 1, H, W] in the depth unit; ``confidence`` [B, 1, H, W] in [0, 1]; ``uncertainty``
+[B, 1, H, W] (depth unit) where the model has the head. A model with no attention layers (the
+``mono`` ablation) has the ``source`` input only.
 """
 
 import json
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
 
 from mvs2d_contract.errors import ContractError
+from mvs2d_contract.sampling import epipolar_sampling
 
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"
 SIZE_MULTIPLE = 32
-INPUTS: dict[str, int] = {"source": 4, "references": 5, "intrinsics": 4, "ref_from_source": 4}
-"""Input name -> rank."""
+IMAGE_INPUTS: dict[str, int] = {"source": 4, "references": 5}
+"""Image input name -> rank."""
 REQUIRED_OUTPUTS: tuple[str, ...] = ("depth", "confidence")
 OPTIONAL_OUTPUTS: tuple[str, ...] = ("uncertainty",)
 DEPTH_UNITS: dict[str, float] = {"m": 1.0, "mm": 1000.0}
 """Depth unit -> units per metre."""
+QUANTIZATIONS: tuple[str, ...] = ("none", "int8")
+"""How the file stores its arithmetic: ``none`` (float32 compute) or ``int8`` (QDQ)."""
+
+
+def sampling_names(stage: str) -> tuple[str, str]:
+    """The (grid, outside) input names of one attention stage."""
+    return f"grid_{stage}", f"outside_{stage}"
+
+
+def input_ranks(attention_layers: tuple[str, ...]) -> dict[str, int]:
+    """The graph's inputs in order, name -> rank, for a model fused at ``attention_layers``."""
+    if not attention_layers:
+        return {"source": IMAGE_INPUTS["source"]}
+    ranks = dict(IMAGE_INPUTS)
+    for stage in attention_layers:
+        grid, outside = sampling_names(stage)
+        ranks[grid], ranks[outside] = 6, 5
+    return ranks
+
 
 OUTPUT_MEANINGS: dict[str, str] = {
     "depth": "z-depth of each source pixel along the camera's optical axis, in depth_unit",
@@ -57,6 +83,15 @@ class ModelMetadata:
     training_data: str
     weights: str
     outputs: tuple[str, ...]
+    attention_strides: tuple[int, ...]
+    """Feature stride of each attention stage, ``attention_layers`` order."""
+    hypotheses: tuple[float, ...]
+    """The D depth hypotheses the graph's grids must be built from, far to near, exactly as the
+    network holds them (float32 values; a checkpoint stored in fp16 rounds them)."""
+    quantization: str = "none"
+    validation: dict = field(default_factory=dict)
+    """Reduced-precision paths measured against fp32: ``"provider/precision"`` -> record
+    (``model_export.validation``). Empty: none measured, so none is chosen automatically."""
     format_version: str = FORMAT_VERSION
 
     def to_props(self) -> dict[str, str]:
@@ -65,20 +100,23 @@ class ModelMetadata:
         props["training_resolution"] = "x".join(str(v) for v in self.training_resolution)
         props["outputs"] = ",".join(self.outputs)
         props["attention_layers"] = ",".join(self.attention_layers)
+        props["attention_strides"] = ",".join(str(v) for v in self.attention_strides)
+        props["hypotheses"] = json.dumps(list(self.hypotheses))
+        props["validation"] = json.dumps(self.validation, sort_keys=True)
         props["output_meanings"] = json.dumps({k: OUTPUT_MEANINGS[k] for k in self.outputs})
         return props
 
     @classmethod
     def from_props(cls, props: dict[str, str]) -> "ModelMetadata":
         """Parse and validate metadata_props; raises :class:`ContractError` naming the key."""
+        if "format_version" in props and props["format_version"] != FORMAT_VERSION:
+            raise ContractError(
+                f"model format_version is {props['format_version']!r}; this build reads "
+                f"{FORMAT_VERSION!r} (re-export the checkpoint with this build's mvs2d-export)"
+            )
         missing = [k for k in cls.__dataclass_fields__ if k not in props]
         if missing:
             raise ContractError(f"model metadata lacks {missing} (is it an mvs2d export?)")
-        if props["format_version"] != FORMAT_VERSION:
-            raise ContractError(
-                f"model format_version is {props['format_version']!r}; "
-                f"this build reads {FORMAT_VERSION!r}"
-            )
         try:
             height, width = (int(v) for v in props["training_resolution"].split("x"))
             metadata = cls(
@@ -93,8 +131,12 @@ class ModelMetadata:
                 training_data=props["training_data"],
                 weights=props["weights"],
                 outputs=tuple(props["outputs"].split(",")),
+                attention_strides=tuple(int(v) for v in props["attention_strides"].split(",") if v),
+                hypotheses=tuple(float(v) for v in json.loads(props["hypotheses"])),
+                quantization=props["quantization"],
+                validation=json.loads(props["validation"]),
             )
-        except ValueError as err:
+        except (ValueError, TypeError) as err:
             raise ContractError(f"model metadata does not parse: {err}") from err
         if metadata.depth_unit not in DEPTH_UNITS:
             raise ContractError(
@@ -103,6 +145,16 @@ class ModelMetadata:
         if not 0 < metadata.min_depth < metadata.max_depth:
             raise ContractError(
                 f"model depth range [{metadata.min_depth}, {metadata.max_depth}] is not valid"
+            )
+        if len(metadata.attention_strides) != len(metadata.attention_layers):
+            raise ContractError("model attention_strides do not match its attention_layers")
+        if len(metadata.hypotheses) != metadata.num_hypotheses:
+            raise ContractError(
+                f"model lists {len(metadata.hypotheses)} hypotheses, not {metadata.num_hypotheses}"
+            )
+        if metadata.quantization not in QUANTIZATIONS:
+            raise ContractError(
+                f"model quantization {metadata.quantization!r} is not one of {list(QUANTIZATIONS)}"
             )
         unknown = set(metadata.outputs) - set(REQUIRED_OUTPUTS) - set(OPTIONAL_OUTPUTS)
         if unknown or not set(REQUIRED_OUTPUTS) <= set(metadata.outputs):
@@ -116,10 +168,62 @@ def check_signature(inputs: dict[str, int], outputs: list[str], metadata: ModelM
     Args:
         inputs: graph input name -> rank; outputs: graph output names.
     """
-    expected = INPUTS if metadata.attention_layers else {"source": INPUTS["source"]}
+    expected = input_ranks(metadata.attention_layers)
     if inputs != expected:
         raise ContractError(f"model inputs {inputs} are not the contract's {expected}")
     if list(outputs) != list(metadata.outputs):
         raise ContractError(
             f"model outputs {outputs} are not those its metadata lists {metadata.outputs}"
         )
+
+
+def sampling_feed(
+    attention_layers: tuple[str, ...],
+    attention_strides: tuple[int, ...],
+    hypotheses: np.ndarray | tuple[float, ...],
+    intrinsics: np.ndarray,
+    ref_from_source: np.ndarray,
+    image_size: tuple[int, int],
+) -> dict[str, np.ndarray]:
+    """The graph's grid and outside inputs for one batch of cameras, in graph order (empty for
+    ``mono``). The first three arguments are the model's (its metadata's fields of those names).
+
+    Args:
+        hypotheses: [D] depths in the model's depth unit, far to near.
+        intrinsics: [B, N+1, 3, 3] pixels at ``image_size``, source first.
+        ref_from_source: [B, N, 4, 4] in the model's depth unit (float64 preferred).
+        image_size: (H, W) of the network's input images.
+    """
+    feed = {}
+    for stage, stride in zip(attention_layers, attention_strides, strict=True):
+        grid, outside = sampling_names(stage)
+        feed[grid], feed[outside] = epipolar_sampling(
+            intrinsics, ref_from_source, np.asarray(hypotheses), stride, image_size
+        )
+    return feed
+
+
+def graph_feed(
+    metadata: ModelMetadata,
+    source: np.ndarray,
+    references: np.ndarray,
+    intrinsics: np.ndarray,
+    ref_from_source: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """The graph's inputs, in order, from what ``MVS2D.forward`` takes: the images as they are,
+    the grids built from the cameras (:func:`sampling_feed`).
+
+    Args:
+        source: [B, 3, H, W] float32; references: [B, N, 3, H, W] float32;
+        intrinsics: [B, N+1, 3, 3] pixels at H x W; ref_from_source: [B, N, 4, 4] depth unit.
+    """
+    feed = {"source": source, "references": references}
+    feed |= sampling_feed(
+        metadata.attention_layers,
+        metadata.attention_strides,
+        metadata.hypotheses,
+        intrinsics,
+        ref_from_source,
+        source.shape[-2:],
+    )
+    return {name: feed[name] for name in input_ranks(metadata.attention_layers)}

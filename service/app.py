@@ -23,6 +23,8 @@ def create_app(settings: Settings, engine: DepthEngine) -> FastAPI:
     """The app serving ``engine`` (loaded; it is warmed up here, off the event loop) with
     ``settings``."""
     state = ServiceState(settings, engine, Metrics())
+    path = engine.choice.path
+    state.metrics.execution.labels(path.provider, path.precision).set(1)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -65,5 +67,11 @@ def _warm_up(state: ServiceState) -> None:
     state.ready = True
     log.info(
         "model ready",
-        extra={"fields": {"model": state.engine.model_id, "provider": state.engine.provider}},
+        extra={
+            "fields": {
+                "model": state.engine.model_id,
+                "execution": state.engine.path_name,
+                "reason": state.engine.choice.reason,
+            }
+        },
     )

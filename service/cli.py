@@ -1,15 +1,19 @@
 """``mvs2d-serve``: run the depth service on uvicorn."""
 
 import argparse
+import logging
 import sys
 from pathlib import Path
 
 import uvicorn
 
+from mvs2d_contract.runtime import PathUnavailable
 from service.app import create_app
 from service.engine import DepthEngine, EngineOptions
 from service.observability import configure_logging
-from service.settings import Settings
+from service.settings import PRECISION_CHOICES, PROVIDER_CHOICES, Settings
+
+log = logging.getLogger("mvs2d.service")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -24,6 +28,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--threads", type=int, help="onnxruntime threads, 0 = one per core (MVS2D_THREADS)"
+    )
+    parser.add_argument(
+        "--provider",
+        choices=PROVIDER_CHOICES,
+        help="execution provider; default auto (MVS2D_PROVIDER)",
+    )
+    parser.add_argument(
+        "--precision",
+        choices=PRECISION_CHOICES,
+        help="default auto: the fastest validated for this model on this CPU (MVS2D_PRECISION)",
+    )
+    parser.add_argument(
+        "--cache-dir", type=Path, help="OpenVINO compiled-model cache (MVS2D_CACHE_DIR)"
     )
     args = parser.parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}
@@ -40,11 +57,26 @@ def main(argv: list[str] | None = None) -> int:
                 intra_op_threads=settings.threads,
                 max_references=settings.max_references,
                 warmup=False,
+                provider=settings.provider,
+                precision=settings.precision,
+                cache_dir=str(settings.cache_dir) if settings.cache_dir else None,
             ),
         )
+    except PathUnavailable as err:  # asked for a provider/precision this machine cannot give
+        print(f"mvs2d-serve: {err}", file=sys.stderr)
+        return 2
     except Exception as err:  # a missing, corrupt or foreign model file: say so and stop
         print(f"mvs2d-serve: cannot load model {settings.model}: {err}", file=sys.stderr)
         return 2
+    log.info(
+        "execution path chosen",
+        extra={"fields": {"execution": engine.path_name, "reason": engine.choice.reason}},
+    )
+    if settings.cache_dir and engine.choice.path.provider != "openvino":
+        log.warning(
+            "cache_dir is not used: only the openvino provider compiles",
+            extra={"fields": {"cache_dir": str(settings.cache_dir), "execution": engine.path_name}},
+        )
     uvicorn.run(
         create_app(settings, engine),
         host=settings.host,

@@ -29,8 +29,9 @@ from mvs2d_contract import (
     to_world_to_camera,
     validate_intrinsics,
 )
-from mvs2d_contract.onnx_io import DEPTH_UNITS, ModelMetadata, check_signature
+from mvs2d_contract.onnx_io import DEPTH_UNITS, ModelMetadata, check_signature, graph_feed
 from mvs2d_contract.poses import Axes, PoseConvention
+from mvs2d_contract.runtime import PathChoice, choose_path, create_session, session_options
 from service.preprocess import (
     as_float_rgb,
     check_working_resolution,
@@ -65,6 +66,12 @@ class EngineOptions:
     or ``bilinear``."""
     max_references: int = 16
     warmup: bool = True
+    provider: str = "auto"
+    """``auto``, ``cpu`` or ``openvino`` (``mvs2d_contract.runtime``)."""
+    precision: str = "auto"
+    """``auto``, ``fp32``, ``bf16`` or ``int8``."""
+    cache_dir: str | None = None
+    """OpenVINO's compiled-model cache: a restart with the same model skips compilation."""
 
 
 @dataclass(frozen=True)
@@ -127,14 +134,16 @@ class DepthEngine:
         self.path = Path(model_path)
         if not self.path.is_file():
             raise ContractError(f"model file {self.path} does not exist")
+        self.metadata = _read_metadata(self.path)
+        self.choice: PathChoice = choose_path(
+            self.metadata, self.options.provider, self.options.precision
+        )
         try:
             self.session = self._session()
         except (Fail, InvalidGraph, InvalidProtobuf, RuntimeException) as err:
             raise ContractError(
-                f"model file {self.path} is not a loadable ONNX model: {err}"
+                f"model file {self.path} does not load on {self.choice.path}: {err}"
             ) from err
-        props = dict(self.session.get_modelmeta().custom_metadata_map)
-        self.metadata = ModelMetadata.from_props(props)
         ranks = {i.name: len(i.shape) for i in self.session.get_inputs()}
         self.output_names = [o.name for o in self.session.get_outputs()]
         check_signature(ranks, self.output_names, self.metadata)
@@ -144,9 +153,9 @@ class DepthEngine:
             self.warm_up()
 
     @property
-    def provider(self) -> str:
-        """The execution provider actually running (onnxruntime falls back silently)."""
-        return self.session.get_providers()[0]
+    def path_name(self) -> str:
+        """The execution path serving, ``provider/precision`` (e.g. ``openvino/bf16``)."""
+        return str(self.choice.path)
 
     @property
     def multi_view(self) -> bool:
@@ -160,12 +169,12 @@ class DepthEngine:
             raise ValueError(f"execution_mode must be one of {list(EXECUTION_MODE)}")
         if o.output_interpolation not in ("nearest", "bilinear"):
             raise ValueError("output_interpolation must be 'nearest' or 'bilinear'")
-        settings = ort.SessionOptions()
-        settings.intra_op_num_threads = o.intra_op_threads or (os.cpu_count() or 1)
+        threads = o.intra_op_threads or (os.cpu_count() or 1)
+        settings = session_options(self.choice.path, threads, o.cache_dir)
         settings.inter_op_num_threads = o.inter_op_threads
         settings.graph_optimization_level = GRAPH_OPTIMIZATION[o.graph_optimization]
         settings.execution_mode = EXECUTION_MODE[o.execution_mode]
-        return ort.InferenceSession(str(self.path), settings, providers=["CPUExecutionProvider"])
+        return create_session(str(self.path), self.choice.path, settings)
 
     def warm_up(self) -> None:
         """One inference at the training size, so the first request pays no start-up cost."""
@@ -210,21 +219,23 @@ class DepthEngine:
         )
         resized = [resize_view(image, kv, size) for image, kv in zip(images, k, strict=True)]
         stacked = np.stack([r[0] for r in resized])
-        feed = {
-            "source": stacked[None, 0],
-            "references": stacked[None, 1:],
-            "intrinsics": np.stack([r[1] for r in resized]).astype(np.float32)[None],
-            "ref_from_source": ref_from_source(world_to_camera).astype(np.float32)[None]
-            if views > 1
-            else None,
-        }
-        feed = {name: feed[name] for name in self.input_names}
+        images_done = time.perf_counter()
+        feed = graph_feed(
+            self.metadata,
+            stacked[None, 0],
+            stacked[None, 1:],
+            np.stack([r[1] for r in resized])[None],
+            ref_from_source(world_to_camera)[None],
+        )
         return PreparedInput(
             feed=feed,
             source_size=images[0].shape[:2],
             working_resolution=size,
             depth_scale=1.0 / (per_metre * query.unit_scale),
-            timings={"preprocess": time.perf_counter() - started},
+            timings={
+                "preprocess": images_done - started,
+                "geometry": time.perf_counter() - images_done,
+            },
         )
 
     def infer(self, batch: list[PreparedInput]) -> list[dict[str, np.ndarray]]:
@@ -265,6 +276,17 @@ class DepthEngine:
         """Depth of one request: :meth:`prepare`, :meth:`infer`, :meth:`finish`."""
         item = self.prepare(query)
         return self.finish(item, self.infer([item])[0])
+
+
+def _read_metadata(path: Path) -> ModelMetadata:
+    """The model's metadata, read before choosing how to run it (a bare CPU session)."""
+    settings = ort.SessionOptions()
+    settings.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    try:
+        session = ort.InferenceSession(str(path), settings, providers=["CPUExecutionProvider"])
+    except (Fail, InvalidGraph, InvalidProtobuf, RuntimeException) as err:
+        raise ContractError(f"model file {path} is not a loadable ONNX model: {err}") from err
+    return ModelMetadata.from_props(dict(session.get_modelmeta().custom_metadata_map))
 
 
 def _sha256(path: Path) -> str:

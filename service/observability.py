@@ -49,6 +49,12 @@ class Metrics:
             ["reason"],
             registry=self.registry,
         )
+        self.execution = Gauge(
+            "mvs2d_execution_path",
+            "1 for the provider and precision serving the model (chosen by --provider/--precision)",
+            ["provider", "precision"],
+            registry=self.registry,
+        )
         self.queue_depth = Gauge(
             "mvs2d_queue_depth", "Requests waiting for inference", registry=self.registry
         )

@@ -98,6 +98,18 @@ class Problem(BaseModel):
     request_id: str | None = None
 
 
+class ExecutionInfo(BaseModel):
+    """How the model runs here (``--provider``, ``--precision``; ``auto`` resolved)."""
+
+    path: str = Field(description="provider/precision, e.g. openvino/bf16")
+    provider: str
+    precision: str
+    reason: str = Field(description="what was asked, and what was passed over and why")
+    validated: dict | None = Field(
+        description="the model's recorded validation of this path (null: fp32, or unmeasured)"
+    )
+
+
 class ModelInfo(BaseModel):
     id: str
     variant: str
@@ -110,4 +122,7 @@ class ModelInfo(BaseModel):
     training_data: str
     weights: str
     outputs: dict[str, str]
-    execution_provider: str
+    execution: ExecutionInfo
+    validation: dict[str, dict] = Field(
+        description="reduced-precision paths measured against fp32 at export, by provider/precision"
+    )

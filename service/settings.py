@@ -5,6 +5,16 @@ from pathlib import Path
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from mvs2d_contract.runtime import PRECISIONS, PROVIDERS
+
+PROVIDER_CHOICES = ("auto", *PROVIDERS)
+PRECISION_CHOICES = ("auto", *PRECISIONS)
+
+
+def _one_of(choices: tuple[str, ...]) -> str:
+    return f"^({'|'.join(choices)})$"
+
+
 BUNDLED_MODEL = Path(__file__).resolve().parent / "models" / "mvs2d_scannet_synthetic.onnx"
 
 
@@ -25,4 +35,13 @@ class Settings(BaseSettings):
     max_pixels: int = Field(4096 * 4096, gt=0, description="per image, checked from the header")
     max_references: int = Field(16, ge=1)
     log_format: str = Field("json", pattern="^(json|text)$")
+    provider: str = Field(
+        "auto", pattern=_one_of(PROVIDER_CHOICES), description="execution provider (auto: fastest)"
+    )
+    precision: str = Field(
+        "auto",
+        pattern=_one_of(PRECISION_CHOICES),
+        description="auto: the fastest precision validated for this model on this CPU",
+    )
+    cache_dir: Path | None = Field(None, description="OpenVINO compiled-model cache directory")
     drain_seconds: float = Field(30.0, ge=0, description="on SIGTERM, time for in-flight requests")

@@ -185,3 +185,13 @@ def example_views(frame_ids: tuple[int, ...] = (0, 1, 2)) -> dict[str, np.ndarra
         "K": np.loadtxt(EXAMPLE / "intrinsics.txt"),
         "depth": depth_mm.astype(np.float64) / 1000.0,
     }
+
+
+def session_feed(session, inputs: tuple) -> dict[str, np.ndarray]:
+    """The ONNX feed of network inputs (source, references, intrinsics, ref_from_source; arrays
+    or tensors) for an onnxruntime ``session`` of an mvs2d model: the grids from its metadata."""
+    from mvs2d_contract.onnx_io import ModelMetadata, graph_feed
+
+    metadata = ModelMetadata.from_props(dict(session.get_modelmeta().custom_metadata_map))
+    arrays = (x.numpy() if hasattr(x, "numpy") else x for x in inputs)
+    return graph_feed(metadata, *arrays)

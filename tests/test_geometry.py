@@ -133,3 +133,22 @@ def test_resizing_scales_rows_per_axis() -> None:
     scaled = scale_intrinsics(K, (480, 640), (240, 160))
     np.testing.assert_allclose(scaled, [[125, 0, 80], [0, 255, 120], [0, 0, 1]])
     validate_intrinsics(scaled[None])
+
+
+def test_sampling_grids_follow_the_release_conventions() -> None:
+    """Identity pose: each pixel samples itself (align_corners normalisation, K divided by the
+    stride); a point exactly on the last column is inside (the float64 rule); a reference that
+    looks away sees every hypothesis as outside, even where its projection lands in the image."""
+    from mvs2d_contract.sampling import epipolar_sampling
+
+    k = np.array([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]])
+    views = np.repeat(k[None, None], 3, axis=1)  # [1, 3, 3, 3]
+    turned = np.diag([-1.0, 1.0, -1.0, 1.0])  # 180 degrees about y: points are behind it
+    transforms = np.stack([np.eye(4), turned])[None]
+    grid, outside = epipolar_sampling(views, transforms, np.array([5.0, 2.0]), 8, (96, 128))
+    assert grid.shape == (1, 2, 2, 12, 16, 2) and grid.dtype == np.float32
+    assert outside.shape == (1, 2, 2, 12, 16) and outside.dtype == bool
+    xs = np.arange(16) / 7.5 - 1
+    np.testing.assert_allclose(grid[0, 0, 1, 3, :, 0], xs, atol=1e-6)
+    assert grid[0, 0, 0, 11, 15].tolist() == [1.0, 1.0] and not outside[0, 0].any()
+    assert outside[0, 1].all()

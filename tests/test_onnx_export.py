@@ -14,7 +14,8 @@ from model_export.checkpoint import save_checkpoint
 from model_export.export import main as export_main
 from model_export.export import random_inputs, verify_onnx
 from mvs2d_contract import ContractError
-from mvs2d_contract.onnx_io import INPUTS, ModelMetadata
+from mvs2d_contract.onnx_io import ModelMetadata
+from mvs2d_contract.runtime import ExecutionPath, unavailable_reason
 
 from fixtures import (
     GOLDEN_FILES,
@@ -24,6 +25,7 @@ from fixtures import (
     golden_inputs,
     needs_shared,
     sensitivity,
+    session_feed,
 )
 
 
@@ -38,8 +40,8 @@ def session(path: Path) -> ort.InferenceSession:
 def test_onnxruntime_matches_the_goldens(name: str, official_models) -> None:
     variant = GOLDEN_FILES[name]
     g, noise = golden(name), sensitivity()[name]
-    feed = {k: v.numpy() for k, v in zip(INPUTS, golden_inputs(g), strict=True)}
     s = session(official_models(variant))
+    feed = session_feed(s, golden_inputs(g))
     outputs = dict(zip([o.name for o in s.get_outputs()], s.run(None, feed), strict=True))
     assert (
         np.abs(outputs["depth"][0, 0] - g["depth"]).max()
@@ -64,7 +66,7 @@ def test_one_file_serves_any_view_count_and_size(exported_models) -> None:
         (6, 160, 224),
     ]:
         inputs = random_inputs(references, height, width, seed=references + height)
-        depth, confidence = s.run(["depth", "confidence"], dict(zip(INPUTS, inputs, strict=True)))
+        depth, confidence = s.run(["depth", "confidence"], session_feed(s, inputs))
         with torch.inference_mode():
             expected = model(*(torch.from_numpy(x) for x in inputs))
         assert depth.shape == (1, 1, height, width)
@@ -75,13 +77,20 @@ def test_one_file_serves_any_view_count_and_size(exported_models) -> None:
 def test_graph_contract(exported_models) -> None:
     graph = onnx.load(str(exported_models("dtu")))
     assert graph.opset_import[0].version >= 17
-    assert [i.name for i in graph.graph.input] == list(INPUTS)
+    assert [i.name for i in graph.graph.input] == [
+        "source",
+        "references",
+        "grid_layer2",
+        "outside_layer2",
+    ]
     assert [o.name for o in graph.graph.output] == ["depth", "confidence", "uncertainty"]
     dims = {
         i.name: [d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim]
         for i in graph.graph.input
     }
     assert dims["references"] == ["batch", "references", 3, "height", "width"]
+    assert dims["grid_layer2"] == ["batch", "references", 96, "height_8", "width_8", 2]
+    assert graph.graph.input[3].type.tensor_type.elem_type == onnx.TensorProto.BOOL
     grid_samples = [n for n in graph.graph.node if n.op_type == "GridSample"]
     assert grid_samples and not [n for n in graph.graph.node if n.op_type == "Inverse"]
     metadata = ModelMetadata.from_props({p.key: p.value for p in graph.metadata_props})
@@ -107,6 +116,8 @@ def test_metadata_is_validated() -> None:
         "synthetic",
         "w",
         ("depth", "confidence"),
+        (8,),
+        tuple(range(1, 33)),
     ).to_props()
     assert ModelMetadata.from_props(good).training_resolution == (192, 256)
     with pytest.raises(ContractError, match=r"lacks \['variant'\]"):
@@ -115,6 +126,14 @@ def test_metadata_is_validated() -> None:
         ModelMetadata.from_props(dict(good, format_version="9"))
     with pytest.raises(ContractError, match="depth_unit 'ft'"):
         ModelMetadata.from_props(dict(good, depth_unit="ft"))
+    with pytest.raises(ContractError, match="format_version is '1'.*re-export"):
+        ModelMetadata.from_props(dict(good, format_version="1"))
+    with pytest.raises(ContractError, match="lists 2 hypotheses, not 32"):
+        ModelMetadata.from_props(dict(good, hypotheses="[1.0, 2.0]"))
+    with pytest.raises(ContractError, match="attention_strides do not match"):
+        ModelMetadata.from_props(dict(good, attention_strides="8,16"))
+    with pytest.raises(ContractError, match="quantization 'fp8'"):
+        ModelMetadata.from_props(dict(good, quantization="fp8"))
 
 
 def test_verification_catches_a_wrong_graph(tmp_path: Path, exported_models) -> None:
@@ -140,6 +159,7 @@ def test_export_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
     out = tmp_path / "m.onnx"
     code = export_main(
         ["--official-checkpoint", str(checkpoint), "--variant", "scannet", "--out", str(out)]
+        + ["--validation-scenes", "1"]
     )
     assert code == 0 and out.is_file()
     printed = capsys.readouterr().out
@@ -148,13 +168,27 @@ def test_export_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> N
         {p.key: p.value for p in onnx.load(str(out)).metadata_props}
     )
     assert metadata.weights == "original MVS2D release checkpoint model.pth"
+    # An official checkpoint gets its reduced precision measured and recorded like ours.
+    bf16 = ExecutionPath("openvino", "bf16")
+    if unavailable_reason(bf16, metadata) is None:
+        record = metadata.validation["openvino/bf16"]
+        assert set(record["data"]) == {
+            "rendered validation scenes (1) at 480x640",
+        }
+        assert record["absrel_change"] == max(
+            (r["absrel_change"] for r in record["data"].values()), key=abs
+        )
+        assert f"openvino/bf16 AbsRel {record['absrel_fp32']:.4f} (fp32)" in printed
+    else:
+        assert metadata.validation == {} and "openvino/bf16: not measured" in printed
 
 
 def test_export_command_on_our_checkpoint(tmp_path: Path, capsys) -> None:
     checkpoint = tmp_path / "ours.safetensors"
     save_checkpoint(deterministic_model("dtu", gain=1.5), checkpoint, extra={"weights": "formula"})
     out = tmp_path / "m.onnx"
-    assert export_main(["--checkpoint", str(checkpoint), "--out", str(out)]) == 0
+    command = ["--checkpoint", str(checkpoint), "--out", str(out), "--validation-scenes", "0"]
+    assert export_main(command) == 0
     assert "verify N=2 128x96 uncertainty" in capsys.readouterr().out
     metadata = ModelMetadata.from_props(
         {p.key: p.value for p in onnx.load(str(out)).metadata_props}

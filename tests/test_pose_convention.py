@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from model_export.epipolar import project_to_references, sample_references
+from model_export.epipolar import warp_references
 from mvs2d_contract import ref_from_source, to_world_to_camera
 
 from fixtures import needs_shared, scannet_frames
@@ -18,16 +18,14 @@ def photometric_error(frames: dict, convention: str, depth: np.ndarray) -> np.nd
     views, _, height, width = images.shape
     relative = ref_from_source(to_world_to_camera(frames["poses"], convention))
     k = torch.from_numpy(np.repeat(frames["K"][None], views, axis=0))
-    grid, outside = project_to_references(
-        k[None, 0],
-        k[None, 1:],
+    warped, outside = warp_references(
+        images[None, 1:],
+        k[None],
         torch.from_numpy(relative)[None],
         torch.from_numpy(depth)[None, None],
-        (height, width),
-        (height, width),
     )
-    warped = sample_references(images[None, 1:], grid)[0, :, :, 0]  # [N, 3, H, W]
-    valid = (torch.from_numpy(frames["depth"]) > 0) & ~outside[0, :, 0]  # [N, H, W]
+    warped = warped[0]  # [N, 3, H, W]
+    valid = (torch.from_numpy(frames["depth"]) > 0) & ~outside[0]  # [N, H, W]
     error = (warped - images[:1]).abs().mean(1)
     return np.array([error[i][valid[i]].mean().item() for i in range(views - 1)])
 

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from live_server import running_server
 
+from mvs2d_contract.runtime import openvino_device
 from service.engine import DepthEngine, EngineOptions
 
 from fixtures import example_query, example_views
@@ -114,8 +115,17 @@ def test_model_health_and_metrics(server) -> None:
         and info["depth_range"] == [0.3, 10.1]
         and info["trained_views"] == 3
     )
-    assert info["execution_provider"] == "CPUExecutionProvider"
+    # auto on a model with no recorded validation: fp32, on OpenVINO where it is installed.
+    provider = "cpu" if openvino_device() is None else "openvino"
+    execution = info["execution"]
+    assert (execution["path"], execution["validated"], info["validation"]) == (
+        f"{provider}/fp32",
+        None,
+        {},
+    )
+    assert execution["reason"].startswith("asked auto/auto")
     text = httpx.get(f"{url}/metrics").text
+    assert f'mvs2d_execution_path{{precision="fp32",provider="{provider}"}} 1.0' in text
     for name in (
         "mvs2d_requests_total",
         "mvs2d_stage_seconds_bucket",

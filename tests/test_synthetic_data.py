@@ -14,7 +14,7 @@ from model_export.data.synthetic import (
     render_sample,
     renderer_fingerprint,
 )
-from model_export.epipolar import project_to_references, sample_references
+from model_export.epipolar import warp_references
 from mvs2d_contract import invert_rigid, ref_from_source
 
 SIZE = (48, 64)
@@ -74,11 +74,10 @@ def test_views_are_photo_consistent() -> None:
         relative = torch.from_numpy(ref_from_source(sample["world_to_camera"].numpy())).float()
         k = sample["intrinsics"]
         for depth, out in ((sample["depths"][0], errors), (torch.full((96, 128), 3.0), controls)):
-            grid, outside = project_to_references(
-                k[None, 0], k[None, 1:], relative[None], depth[None, None], (96, 128), (96, 128)
+            warped, outside = warp_references(
+                sample["images"][None, 1:], k[None], relative[None], depth[None, None]
             )
-            warped = sample_references(sample["images"][None, 1:], grid)[0, :, :, 0]
-            inside = ~outside[0, :, 0]
+            warped, inside = warped[0], ~outside[0]
             error = (warped - sample["images"][:1]).abs().mean(1)
             out.append(error[inside].median().item())
     assert np.mean(errors) < 0.01

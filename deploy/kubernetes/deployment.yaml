@@ -36,6 +36,14 @@ spec:
               value: "30"
             - name: MVS2D_LOG_FORMAT
               value: json
+            # auto: OpenVINO bf16 where the CPU has it and the model's recorded validation allows
+            # it, else fp32; pin both (e.g. openvino / bf16) to make a node without it fail fast
+            - name: MVS2D_PROVIDER
+              value: auto
+            - name: MVS2D_PRECISION
+              value: auto
+            - name: MVS2D_CACHE_DIR   # compiled model, kept across container restarts in the pod
+              value: /var/cache/mvs2d
           resources:
             # measured: 454 MiB idle, 784 MiB after 8 concurrent 480x640 clients (docs/service.md)
             requests:
@@ -71,6 +79,10 @@ spec:
           volumeMounts:
             - name: tmp
               mountPath: /tmp
+            - name: compile-cache
+              mountPath: /var/cache/mvs2d
       volumes:
         - name: tmp
+          emptyDir: {}
+        - name: compile-cache
           emptyDir: {}

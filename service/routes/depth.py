@@ -16,7 +16,7 @@ from service.responses import choose_format, depth_answer
 from service.state import ServiceState, service_state
 
 router = APIRouter()
-STAGES = ("queue", "preprocess", "inference", "postprocess")
+STAGES = ("queue", "preprocess", "geometry", "inference", "postprocess")
 
 CLIENT_CLOSED_REQUEST = 499
 """Logged (never received) when the client hung up before its answer: nginx's convention."""
@@ -53,7 +53,8 @@ async def depth(
         options.working_resolution,
     )
     item = await run_in_threadpool(engine.prepare, query)
-    item.timings["decode"] = time.perf_counter() - started - item.timings["preprocess"]
+    prepared = item.timings["preprocess"] + item.timings["geometry"]
+    item.timings["decode"] = time.perf_counter() - started - prepared
     try:
         outputs = await queue.submit(
             item, settings.request_timeout_s, lambda: _disconnected(request)

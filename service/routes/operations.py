@@ -8,7 +8,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from mvs2d_contract.onnx_io import OUTPUT_MEANINGS
 from service.openapi import PROBLEM
-from service.schemas import ModelInfo
+from service.schemas import ExecutionInfo, ModelInfo
 from service.state import ServiceState, service_state
 
 router = APIRouter()
@@ -29,7 +29,7 @@ async def readyz(state: State) -> dict[str, str]:
 @router.get("/v1/model", response_model=ModelInfo, summary="What the served model is")
 async def model_info(state: State) -> ModelInfo:
     engine = state.engine
-    m = engine.metadata
+    m, choice = engine.metadata, engine.choice
     return ModelInfo(
         id=engine.model_id,
         variant=m.variant,
@@ -42,7 +42,14 @@ async def model_info(state: State) -> ModelInfo:
         training_data=m.training_data,
         weights=m.weights,
         outputs={k: OUTPUT_MEANINGS[k] for k in m.outputs},
-        execution_provider=engine.provider,
+        execution=ExecutionInfo(
+            path=str(choice.path),
+            provider=choice.path.provider,
+            precision=choice.path.precision,
+            reason=choice.reason,
+            validated=choice.validation,
+        ),
+        validation=m.validation,
     )
 
 

@@ -1,0 +1,194 @@
+"""How an mvs2d ONNX model is run: execution providers, precisions, and the choice between them.
+
+Both sides use this one definition: the exporter measures each reduced-precision path with it
+(``model_export.validation``) and the engine serves with it, so what was validated is what runs.
+
+Paths (``provider/precision``):
+- ``cpu/fp32``: onnxruntime's own CPU provider.
+- ``openvino/fp32``, ``openvino/bf16``: the OpenVINO execution provider (PyPI
+  ``onnxruntime-ep-openvino``, a plugin of the stock onnxruntime) with
+  ``INFERENCE_PRECISION_HINT`` f32 or bf16. bf16 exists only where OpenVINO reports the CPU's
+  native bf16 (AMX, or AVX512-BF16).
+- ``cpu/int8``, ``openvino/int8``: a model file quantised to int8 (QDQ) runs int8 and nothing
+  else; an fp32 file never runs int8.
+
+``auto`` picks the fastest path this machine can run that is exact (fp32) or validated for this
+model (its recorded AbsRel change within :data:`MAX_ABSREL_CHANGE`). A path asked for explicitly
+that cannot be had raises :class:`PathUnavailable`: nothing falls back silently.
+"""
+
+import json
+from dataclasses import dataclass
+from functools import cache
+
+import onnxruntime as ort
+
+from mvs2d_contract.errors import ContractError
+from mvs2d_contract.onnx_io import ModelMetadata
+
+PROVIDERS: tuple[str, ...] = ("cpu", "openvino")
+PRECISIONS: tuple[str, ...] = ("fp32", "bf16", "int8")
+REDUCED_PRECISIONS: tuple[str, ...] = ("bf16", "int8")
+MAX_ABSREL_CHANGE = 0.01
+"""``auto`` takes a reduced precision only where |AbsRel change| vs fp32 was at most this."""
+OPENVINO_EP = "OpenVINOExecutionProvider"
+OPENVINO_HINTS = {"fp32": "f32", "bf16": "bf16", "int8": "f32"}
+"""OpenVINO ``INFERENCE_PRECISION_HINT`` per precision (int8 layers stay int8 under f32)."""
+
+
+class PathUnavailable(ContractError):
+    """An execution path asked for that this machine or this model cannot run."""
+
+
+@dataclass(frozen=True)
+class ExecutionPath:
+    """One provider and precision."""
+
+    provider: str
+    precision: str
+
+    def __str__(self) -> str:
+        return f"{self.provider}/{self.precision}"
+
+
+@dataclass(frozen=True)
+class PathChoice:
+    """The path chosen for a model, and why (logged and reported by the service)."""
+
+    path: ExecutionPath
+    reason: str
+    validation: dict | None
+    """The model's recorded validation of this path (None: fp32, or not measured)."""
+
+
+@cache
+def openvino_device() -> ort.OrtEpDevice | None:
+    """The OpenVINO plugin's CPU device, registered once per process; None where the plugin is
+    not installed."""
+    try:
+        import onnxruntime_ep_openvino
+    except ImportError:
+        return None
+    ort.register_execution_provider_library(OPENVINO_EP, onnxruntime_ep_openvino.get_library_path())
+    for device in ort.get_ep_devices():
+        if device.ep_name == OPENVINO_EP and device.ep_metadata.get("ov_device") == "CPU":
+            return device
+    return None
+
+
+def openvino_has_bf16() -> bool:
+    """Whether OpenVINO reports native bf16 on this CPU (``OPTIMIZATION_CAPABILITIES``)."""
+    device = openvino_device()
+    capabilities = device.ep_metadata.get("OPTIMIZATION_CAPABILITIES", "") if device else ""
+    return "BF16" in capabilities.split()
+
+
+def unavailable_reason(path: ExecutionPath, metadata: ModelMetadata) -> str | None:
+    """Why ``path`` cannot run ``metadata``'s model here, or None where it can."""
+    if path.provider not in PROVIDERS:
+        return f"provider {path.provider!r} is not one of {list(PROVIDERS)}"
+    if path.precision not in PRECISIONS:
+        return f"precision {path.precision!r} is not one of {list(PRECISIONS)}"
+    int8_file = metadata.quantization == "int8"
+    if int8_file != (path.precision == "int8"):
+        held = "an int8 (QDQ) model" if int8_file else "a float model"
+        return f"the model file is {held}; precision {path.precision} needs the other kind"
+    if path.provider == "openvino" and openvino_device() is None:
+        return (
+            "the OpenVINO execution provider is not installed "
+            "(pip install onnxruntime-ep-openvino; it is part of the serve extra on x86-64)"
+        )
+    if path.precision == "bf16" and (path.provider != "openvino" or not openvino_has_bf16()):
+        if path.provider != "openvino":
+            return "bf16 runs on the openvino provider only"
+        return "this CPU has no native bf16 (neither AMX nor AVX512-BF16, as OpenVINO reports)"
+    return None
+
+
+def recorded_validation(path: ExecutionPath, metadata: ModelMetadata) -> dict | None:
+    """The model's validation record of ``path``, or None."""
+    return metadata.validation.get(str(path))
+
+
+def is_validated(path: ExecutionPath, metadata: ModelMetadata) -> bool:
+    """fp32, or a reduced precision whose recorded AbsRel change is within the bound."""
+    if path.precision not in REDUCED_PRECISIONS:
+        return True
+    record = recorded_validation(path, metadata)
+    return record is not None and abs(record["absrel_change"]) <= MAX_ABSREL_CHANGE
+
+
+def choose_path(metadata: ModelMetadata, provider: str, precision: str) -> PathChoice:
+    """Resolve ``provider`` (auto|cpu|openvino) and ``precision`` (auto|fp32|bf16|int8).
+
+    Explicit values are honoured or refused (:class:`PathUnavailable`); ``auto`` takes the first
+    path, fastest first, that runs here and is validated for this model.
+    """
+    providers = PROVIDERS[::-1] if provider == "auto" else (provider,)  # openvino first
+    if precision != "auto":
+        precisions: tuple[str, ...] = (precision,)
+    else:
+        precisions = ("int8",) if metadata.quantization == "int8" else ("bf16", "fp32")
+    refused = []
+    for name in precisions:
+        for provider_name in providers:
+            path = ExecutionPath(provider_name, name)
+            reason = unavailable_reason(path, metadata)
+            if reason is None and precision == "auto" and not is_validated(path, metadata):
+                reason = _unvalidated_reason(path, metadata)
+            if reason is None:
+                asked = f"asked {provider}/{precision}"
+                why = f"{asked}; " + "; ".join(refused) if refused else asked
+                return PathChoice(path, why, recorded_validation(path, metadata))
+            refused.append(f"{path}: {reason}")
+    raise PathUnavailable(f"no execution path for {provider}/{precision}: " + "; ".join(refused))
+
+
+def _unvalidated_reason(path: ExecutionPath, metadata: ModelMetadata) -> str:
+    record = recorded_validation(path, metadata)
+    if record is None:
+        return "not validated for this model (no record in its metadata; ask for it explicitly)"
+    return (
+        f"recorded AbsRel change {record['absrel_change']:+.2%} exceeds "
+        f"{MAX_ABSREL_CHANGE:.0%} (ask for it explicitly)"
+    )
+
+
+def session_options(
+    path: ExecutionPath, threads: int, cache_dir: str | None = None
+) -> ort.SessionOptions:
+    """onnxruntime session options that run ``path`` with ``threads`` intra-op threads, and only
+    ``path``: for OpenVINO, CPU fallback of any node is an error, not a silent placement.
+
+    ``cache_dir``: OpenVINO's compiled-model cache (a restart then skips compilation).
+    """
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = threads
+    if path.provider == "openvino":
+        config = {
+            "INFERENCE_PRECISION_HINT": OPENVINO_HINTS[path.precision],
+            "INFERENCE_NUM_THREADS": threads,
+            "PERFORMANCE_HINT": "LATENCY",
+        }
+        if cache_dir:
+            config["CACHE_DIR"] = cache_dir
+        options.add_session_config_entry("session.disable_cpu_ep_fallback", "1")
+        options.add_provider_for_devices(
+            [openvino_device()], {"load_config": json.dumps({"CPU": config})}
+        )
+    return options
+
+
+def create_session(
+    model: str, path: ExecutionPath, options: ort.SessionOptions
+) -> ort.InferenceSession:
+    """A session for ``model`` on ``path`` (``options`` from :func:`session_options`, further
+    tuned by the caller); raises :class:`PathUnavailable` where onnxruntime placed it elsewhere."""
+    if path.provider == "cpu":
+        session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+    else:
+        session = ort.InferenceSession(model, options)
+    expected = OPENVINO_EP if path.provider == "openvino" else "CPUExecutionProvider"
+    if session.get_providers()[0] != expected:
+        raise PathUnavailable(f"onnxruntime runs {session.get_providers()}, not {expected}")
+    return session

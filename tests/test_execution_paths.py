@@ -1,0 +1,142 @@
+"""Every execution path this machine has reproduces the goldens, and ``auto`` picks only what is
+exact or validated for the model."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_golden import TOLERANCE_X_NOISE
+
+from model_export.validation import write_validation
+from mvs2d_contract.onnx_io import ModelMetadata
+from mvs2d_contract.runtime import (
+    MAX_ABSREL_CHANGE,
+    ExecutionPath,
+    PathUnavailable,
+    choose_path,
+    create_session,
+    session_options,
+    unavailable_reason,
+)
+from service.engine import DepthEngine, EngineOptions
+
+from fixtures import GOLDEN_FILES, golden, golden_inputs, needs_shared, sensitivity, session_feed
+
+FLOAT_PATHS = [
+    ExecutionPath("cpu", "fp32"),
+    ExecutionPath("openvino", "fp32"),
+    ExecutionPath("openvino", "bf16"),
+]
+BF16_MEDIAN_X_SPREAD = 0.05
+"""bf16 keeps 8 significant bits, so it cannot meet the float32-noise bound. The goldens' weights
+are untrained formulas (gain 2.2) that amplify every rounding (depth spans -6..10 m on ScanNet
+frames): bf16 moves them by a median of 2-4% of the golden depth's standard deviation. The bound
+is 5% of it, on the median: it catches a graph that computes something else, not a small
+accuracy loss. The accuracy claim for bf16 is made on trained weights (the bundled model's
+AbsRel below, and the validation ``mvs2d-export`` records)."""
+
+
+def _float_metadata(exported_models) -> ModelMetadata:
+    from model_export.validation import read_metadata
+
+    return read_metadata(exported_models("scannet"))
+
+
+def _skip_unless_available(path: ExecutionPath, metadata: ModelMetadata) -> None:
+    reason = unavailable_reason(path, metadata)
+    if reason is not None:
+        pytest.skip(f"{path} cannot run here: {reason}")
+
+
+@needs_shared
+@pytest.mark.parametrize("path", FLOAT_PATHS, ids=str)
+@pytest.mark.parametrize("name", sorted(GOLDEN_FILES))
+def test_every_path_reproduces_the_goldens(name: str, path: ExecutionPath, official_models) -> None:
+    variant = GOLDEN_FILES[name]
+    model = official_models(variant)
+    session = create_session(str(model), path, session_options(path, 0))
+    _skip_unless_available(
+        path, ModelMetadata.from_props(dict(session.get_modelmeta().custom_metadata_map))
+    )
+    g, noise = golden(name), sensitivity()[name]
+    depth = session.run(["depth"], session_feed(session, golden_inputs(g)))[0][0, 0]
+    if path.precision == "fp32":
+        assert np.abs(depth - g["depth"]).max() <= TOLERANCE_X_NOISE * noise["noise64_full"]
+    else:
+        median = np.median(np.abs(depth - g["depth"]))
+        assert median <= BF16_MEDIAN_X_SPREAD * noise["full_std"], median
+
+
+def test_bf16_keeps_the_bundled_models_accuracy() -> None:
+    """The trained model on the sample scene: bf16 AbsRel within 1% of fp32 (the geometry is
+    computed in float64 outside the graph; in-graph bf16 geometry lost ~37% here)."""
+    from model_export.metrics import depth_metrics
+    from service.settings import BUNDLED_MODEL
+
+    from fixtures import example_query, example_views
+
+    bf16 = EngineOptions(warmup=False, provider="openvino", precision="bf16")
+    fp32 = EngineOptions(warmup=False, provider="cpu", precision="fp32")
+    engines = {}
+    for name, options in (("fp32", fp32), ("bf16", bf16)):
+        try:
+            engines[name] = DepthEngine(BUNDLED_MODEL, options)
+        except PathUnavailable as err:
+            pytest.skip(f"openvino/bf16 cannot run here: {err}")
+    truth = example_views()["depth"]
+    absrel = {
+        name: depth_metrics(engine.estimate(example_query()).depth, truth, 0.3, 10.1)["abs_rel"]
+        for name, engine in engines.items()
+    }
+    assert abs(absrel["bf16"] / absrel["fp32"] - 1) <= MAX_ABSREL_CHANGE, absrel
+
+
+def _with_validation(source: Path, folder: Path, change: float) -> Path:
+    """A copy of ``source`` whose metadata records openvino/bf16 at ``change``."""
+    out = folder / f"validated_{change}.onnx"
+    out.write_bytes(source.read_bytes())
+    record = {"absrel_fp32": 0.1, "absrel": 0.1 * (1 + change), "absrel_change": change}
+    write_validation(out, {"openvino/bf16": {**record, "data": {}, "cpu": "test", "date": "-"}})
+    return out
+
+
+def test_auto_takes_reduced_precision_only_where_validated(exported_models, tmp_path) -> None:
+    plain = DepthEngine(exported_models("scannet"), EngineOptions(warmup=False))
+    assert plain.metadata.validation == {}
+    assert plain.choice.path.precision == "fp32" and plain.choice.validation is None
+    too_far = _with_validation(exported_models("scannet"), tmp_path, 2 * MAX_ABSREL_CHANGE)
+    rejected = DepthEngine(too_far, EngineOptions(warmup=False)).choice
+    assert rejected.path.precision == "fp32"
+    within = _with_validation(exported_models("scannet"), tmp_path, 0.5 * MAX_ABSREL_CHANGE)
+    engine = DepthEngine(within, EngineOptions(warmup=False))
+    bf16 = ExecutionPath("openvino", "bf16")
+    _skip_unless_available(bf16, engine.metadata)
+    assert "openvino/bf16: not validated for this model" in plain.choice.reason
+    assert "openvino/bf16: recorded AbsRel change +2.00% exceeds 1%" in rejected.reason
+    assert engine.choice.path == bf16 and engine.choice.validation["absrel_change"] == 0.005
+    assert choose_path(engine.metadata, "auto", "fp32").path == ExecutionPath("openvino", "fp32")
+
+
+def test_explicit_paths_that_cannot_be_had_stop_the_server(exported_models) -> None:
+    """Exit 2 with the reason, never a silent fallback; the missing plugin is hidden from a real
+    ``mvs2d-serve`` process by making its import fail."""
+    import subprocess
+    import sys
+
+    hide_openvino = "import sys; sys.modules['onnxruntime_ep_openvino'] = None; "
+    serve = "from service.cli import main; sys.exit(main(sys.argv[1:]))"
+    model = str(exported_models("scannet"))
+    cases = [
+        (hide_openvino, ["--provider", "openvino"], "OpenVINO execution provider is not installed"),
+        ("import sys; ", ["--provider", "cpu", "--precision", "bf16"], "bf16 runs on the openvino"),
+        ("import sys; ", ["--precision", "int8"], "the model file is a float model"),
+    ]
+    for prelude, flags, message in cases:
+        done = subprocess.run(
+            [sys.executable, "-c", prelude + serve, "--model", model, "--port", "1", *flags],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert done.returncode == 2, done.stderr
+        assert message in done.stderr
