@@ -108,7 +108,9 @@ def main() -> None:
     difference = float(np.abs(result.depth - expected.depth).max())
     print(f"image {args.tag}: {size}; pip list: {len(names)} packages, no torch")
     print(f"model {model['id']} ({model['variant']}, {model['weights']})")
-    print(f"execution path in the image: {model['execution']['path']} ({model['execution']['reason']})")
+    print(
+        f"execution path in the image: {model['execution']['path']} ({model['execution']['reason']})"
+    )
     print(f"cold start to /readyz: {cold_start:.1f} s (buildah run, includes container start)")
     print(
         f"one 480x640 N=2 request through the SDK: {in_image:.3f} s in the image, {outside:.3f} s in-process outside"
