@@ -84,7 +84,7 @@ class EpipolarAttention(nn.Module):
         matching_features: torch.Tensor,
         grid: torch.Tensor,
         outside: torch.Tensor,
-    ) -> torch.Tensor:
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Fuse one stage.
 
         Args:
@@ -94,7 +94,8 @@ class EpipolarAttention(nn.Module):
                 near) in each reference map (``mvs2d_contract.sampling.epipolar_sampling``).
             outside: [B, N, D, h, w] bool, hypotheses outside a reference image or behind it.
         Returns:
-            [B, C, h, w] fused depth-encoder feature.
+            [B, C, h, w] fused depth-encoder feature, and the matching logits [B, N, D, h, w]
+            (scaled dot products before the softmax over hypotheses).
         """
         source_feature = matching_features[:, 0]
         references = matching_features[:, 1:]
@@ -122,4 +123,4 @@ class EpipolarAttention(nn.Module):
         attended = attended.permute(0, 3, 1, 2) * (self.trained_views - 1)  # [B, c, h, w]
 
         fused = self.value_out(attended) + self.matching_out(source_feature)
-        return encoder_feature + self.encoder_out(encoder_feature) + fused
+        return encoder_feature + self.encoder_out(encoder_feature) + fused, logits

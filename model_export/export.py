@@ -28,6 +28,8 @@ from mvs2d_contract.onnx_io import (
     ModelMetadata,
     graph_feed,
     input_ranks,
+    map_outputs,
+    matching_logits_name,
     output_names,
     sampling_names,
 )
@@ -63,7 +65,12 @@ class _Exported(nn.Module):
         self, source: torch.Tensor, references: torch.Tensor, *sampling: torch.Tensor
     ) -> tuple[torch.Tensor, ...]:
         out = self.model.forward_sampled(source, references, list(sampling))
-        return tuple(out[name] for name in output_names(self.model.config.confidence_head))
+        return tuple(
+            out[name]
+            for name in output_names(
+                self.model.config.confidence_head, self.model.config.attention_layers
+            )
+        )
 
 
 def model_metadata(model: MVS2D, training_data: str, weights: str) -> ModelMetadata:
@@ -80,7 +87,7 @@ def model_metadata(model: MVS2D, training_data: str, weights: str) -> ModelMetad
         training_resolution=c.training_resolution,
         training_data=training_data,
         weights=weights,
-        outputs=output_names(c.confidence_head),
+        outputs=output_names(c.confidence_head, c.attention_layers),
         attention_strides=tuple(STAGE_STRIDES[name] for name in c.attention_layers),
         hypotheses=tuple(float(v) for v in model.depth_hypotheses.float()),
     )
@@ -143,7 +150,7 @@ def export_onnx(
     The tracer leaves modules in its own state, so a copy is traced and ``model`` is untouched.
     """
     model = copy.deepcopy(model).float().eval()
-    names = output_names(model.config.confidence_head)
+    names = output_names(model.config.confidence_head, model.config.attention_layers)
     inputs = list(input_ranks(metadata.attention_layers))
     example = graph_feed(metadata, *random_inputs(2, 64, 96, seed=0))
     axes = {
@@ -152,8 +159,11 @@ def export_onnx(
     }
     for stage, stride in zip(metadata.attention_layers, metadata.attention_strides, strict=True):
         stage_axes = {0: "batch", 1: "references", 3: f"height_{stride}", 4: f"width_{stride}"}
-        axes.update(dict.fromkeys(sampling_names(stage), stage_axes))
-    axes.update({name: {0: "batch", 2: "height", 3: "width"} for name in names})
+        axes.update(
+            dict.fromkeys((*sampling_names(stage), matching_logits_name(stage)), stage_axes)
+        )
+    maps = map_outputs(model.config.confidence_head)
+    axes.update(dict.fromkeys(maps, {0: "batch", 2: "height", 3: "width"}))
     with tempfile.TemporaryDirectory() as folder, warnings.catch_warnings():
         # Known and harmless: the TorchScript exporter is "legacy" (the dynamo one does not take
         # this graph's dynamic shapes yet), and strided Slices are left unfolded.
@@ -197,7 +207,7 @@ def verify_onnx(model: MVS2D, path: Path, threads: int = 0) -> float:
     options = ort.SessionOptions()
     options.intra_op_num_threads = threads
     session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-    names = output_names(model.config.confidence_head)
+    names = output_names(model.config.confidence_head, model.config.attention_layers)
     metadata = model_metadata(model, "", "")
     unit = DEPTH_UNITS[model.config.depth_unit]
     span = model.config.max_depth - model.config.min_depth

@@ -11,7 +11,7 @@ from model_export.attention import EpipolarAttention
 from model_export.config import MVS2DConfig
 from model_export.decoder import DepthDecoder, DepthRegressor, FeatureUNet, Refinement
 from model_export.resnet import STAGE_CHANNELS, STAGE_STRIDES, STAGES, ResNet18
-from mvs2d_contract.onnx_io import sampling_feed
+from mvs2d_contract.onnx_io import matching_logits_name, sampling_feed
 
 DEPTH_FEATURES = 256
 """Channels of the depth features fed to the regressor and the refinement."""
@@ -120,7 +120,7 @@ class MVS2D(nn.Module):
     ) -> dict[str, torch.Tensor]:
         """:meth:`forward` with the geometry already turned into ``sampling`` (see
         :meth:`sampling`): what the ONNX graph computes."""
-        skips = self._encode(source, references, sampling)
+        skips, logits = self._encode(source, references, sampling)
         features = self.unet(self.decoder(skips))  # [B, 256 (+1), H/4, W/4]
         depth_features = features[:, :DEPTH_FEATURES]
         coarse, weights, total = self.depth_regressor(depth_features, self.depth_anchors)
@@ -133,15 +133,17 @@ class MVS2D(nn.Module):
             log_uncertainty = upsample4(features[:, DEPTH_FEATURES:])
             outputs["log_uncertainty"] = log_uncertainty
             outputs["uncertainty"] = log_uncertainty.exp()
+        outputs |= {matching_logits_name(name): value for name, value in logits.items()}
         return outputs
 
     def _encode(
         self, source: torch.Tensor, references: torch.Tensor, sampling: list[torch.Tensor]
-    ) -> dict[str, torch.Tensor]:
-        """The depth encoder's skips (``stem``, ``layer1``..``layer4``), fused where configured."""
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """The depth encoder's skips (``stem``, ``layer1``..``layer4``), fused where configured,
+        and the matching logits [B, N, D, h, w] of each attention stage."""
         encoder = self.depth_encoder
         x = encoder.stem(source)
-        skips = {"stem": x}
+        skips, logits = {"stem": x}, {}
         matching = None
         batch, views = references.shape[0], references.shape[1] + 1
         if self.feature_extractor is not None:
@@ -156,9 +158,9 @@ class MVS2D(nn.Module):
                 matching = self.feature_extractor.stage(name, matching)
             if name in self.attention:
                 stage_maps = matching.reshape(batch, views, *matching.shape[1:])
-                x = self.attention[name](x, stage_maps, *stage_sampling[name])
+                x, logits[name] = self.attention[name](x, stage_maps, *stage_sampling[name])
             skips[name] = x
-        return skips
+        return skips, logits
 
     def _confidence(self, weights: torch.Tensor, total: torch.Tensor) -> torch.Tensor:
         """Probability mass [B, 1, h, w] within ``confidence_window`` anchors of the expectation.

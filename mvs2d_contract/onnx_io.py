@@ -12,8 +12,15 @@ Inputs (B, N, H, W dynamic; H and W multiples of :data:`SIZE_MULTIPLE`):
 each attention stage (``attention_layers`` order, stride s), ``grid_<stage>``
 [B, N, D, H/s, W/s, 2] float32 and ``outside_<stage>`` [B, N, D, H/s, W/s] bool. Outputs:
 ``depth`` [B, 1, H, W] in the depth unit; ``confidence`` [B, 1, H, W] in [0, 1]; ``uncertainty``
-[B, 1, H, W] (depth unit) where the model has the head. A model with no attention layers (the
-``mono`` ablation) has the ``source`` input only.
+[B, 1, H, W] (depth unit) where the model has the head; then ``matching_logits_<stage>``
+[B, N, D, H/s, W/s] per attention stage. A model with no attention layers (the ``mono``
+ablation) has the ``source`` input only.
+
+The matching logits are outputs for the sake of the bf16 path: as an inner tensor, OpenVINO fuses
+the attention's dot product into a bf16 subgraph whose 8-bit logits sharpen or flatten the softmax
+over hypotheses (AbsRel +1.6% on the synthetic test split for the bundled model, +13% on one
+scene); as a graph output it stays float32 (+0.3%), and the whole graph runs faster (0.13 s
+instead of 0.17 s at 480x640). Callers need not fetch them.
 """
 
 import json
@@ -62,10 +69,30 @@ OUTPUT_MEANINGS: dict[str, str] = {
 }
 
 
-def output_names(has_uncertainty: bool) -> tuple[str, ...]:
-    """The graph's outputs in order: the required ones, then ``uncertainty`` for models with the
-    confidence head."""
+def output_meaning(name: str) -> str:
+    """What one graph output holds."""
+    if name in OUTPUT_MEANINGS:
+        return OUTPUT_MEANINGS[name]
+    return (
+        "scaled dot products of the source's queries with the reference keys sampled at each "
+        "hypothesis, before the softmax over hypotheses: [B, N, D, H/s, W/s]"
+    )
+
+
+def matching_logits_name(stage: str) -> str:
+    """The output holding one attention stage's scaled dot products."""
+    return f"matching_logits_{stage}"
+
+
+def map_outputs(has_uncertainty: bool) -> tuple[str, ...]:
+    """The per-pixel maps a model answers: the required ones, then ``uncertainty`` for models
+    with the confidence head."""
     return REQUIRED_OUTPUTS + (OPTIONAL_OUTPUTS if has_uncertainty else ())
+
+
+def output_names(has_uncertainty: bool, attention_layers: tuple[str, ...]) -> tuple[str, ...]:
+    """The graph's outputs in order: the maps, then each attention stage's matching logits."""
+    return map_outputs(has_uncertainty) + tuple(matching_logits_name(s) for s in attention_layers)
 
 
 @dataclass(frozen=True)
@@ -103,7 +130,7 @@ class ModelMetadata:
         props["attention_strides"] = ",".join(str(v) for v in self.attention_strides)
         props["hypotheses"] = json.dumps(list(self.hypotheses))
         props["validation"] = json.dumps(self.validation, sort_keys=True)
-        props["output_meanings"] = json.dumps({k: OUTPUT_MEANINGS[k] for k in self.outputs})
+        props["output_meanings"] = json.dumps({k: output_meaning(k) for k in self.outputs})
         return props
 
     @classmethod
@@ -156,8 +183,8 @@ class ModelMetadata:
             raise ContractError(
                 f"model quantization {metadata.quantization!r} is not one of {list(QUANTIZATIONS)}"
             )
-        unknown = set(metadata.outputs) - set(REQUIRED_OUTPUTS) - set(OPTIONAL_OUTPUTS)
-        if unknown or not set(REQUIRED_OUTPUTS) <= set(metadata.outputs):
+        expected = output_names("uncertainty" in metadata.outputs, metadata.attention_layers)
+        if metadata.outputs != expected:
             raise ContractError(f"model outputs {list(metadata.outputs)} do not match the contract")
         return metadata
 

@@ -60,18 +60,28 @@ def project_to_references(
     rotation, translation = transform[..., :3, :3], transform[..., :3, 3:4]
     rays = k_references @ rotation @ np.linalg.inv(k_source)[:, None] @ pixels  # [B, N, 3, hw]
     offset = k_references @ translation  # [B, N, 3, 1]
-    depth = depths.reshape(depths.shape[0], 1, 1, depths.shape[1], -1)  # [B|1, 1, 1, D, hw|1]
-    points = rays[:, :, :, None] * depth + offset[:, :, :, None]  # [B, N, 3, D, hw]
+    depth = depths.reshape(depths.shape[0], 1, depths.shape[1], -1)  # [B|1, 1, D, hw|1]
+    num_depths = depth.shape[2]
 
-    z = points[:, :, 2]
-    safe_z = np.where(np.abs(z) < MIN_ABS_Z, MIN_ABS_Z, z)
-    x_norm = points[:, :, 0] / safe_z / ((ref_width - 1) / 2) - 1
-    y_norm = points[:, :, 1] / safe_z / ((ref_height - 1) / 2) - 1
-    x_out = (x_norm > 1) | (x_norm < -1)
-    y_out = (y_norm > 1) | (y_norm < -1)
-    outside = x_out | y_out | (z <= 0)
-    grid = np.stack([np.where(x_out, 2.0, x_norm), np.where(y_out, 2.0, y_norm)], axis=-1)
-    num_depths = points.shape[3]
+    def coordinate(axis: int) -> np.ndarray:
+        """Row ``axis`` of the points K_ref (R K_src^-1 p d + t): [B, N, D, hw] float64."""
+        value = rays[:, :, axis, None] * depth
+        value += offset[:, :, axis, None]
+        return value
+
+    z = coordinate(2)
+    outside = z <= 0
+    z[np.abs(z) < MIN_ABS_Z] = MIN_ABS_Z
+    grid = np.empty((batch, views, num_depths, height * width, 2), dtype=np.float64)
+    for axis, size in ((0, ref_width), (1, ref_height)):
+        normalised = coordinate(axis)
+        normalised /= z
+        normalised /= (size - 1) / 2
+        normalised -= 1
+        off_image = np.abs(normalised) > 1
+        normalised[off_image] = 2.0
+        outside |= off_image
+        grid[..., axis] = normalised
     return (
         grid.reshape(batch, views, num_depths, height, width, 2),
         outside.reshape(batch, views, num_depths, height, width),

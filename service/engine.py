@@ -29,7 +29,13 @@ from mvs2d_contract import (
     to_world_to_camera,
     validate_intrinsics,
 )
-from mvs2d_contract.onnx_io import DEPTH_UNITS, ModelMetadata, check_signature, graph_feed
+from mvs2d_contract.onnx_io import (
+    DEPTH_UNITS,
+    ModelMetadata,
+    check_signature,
+    graph_feed,
+    map_outputs,
+)
 from mvs2d_contract.poses import Axes, PoseConvention
 from mvs2d_contract.runtime import PathChoice, choose_path, create_session, session_options
 from service.preprocess import (
@@ -145,8 +151,9 @@ class DepthEngine:
                 f"model file {self.path} does not load on {self.choice.path}: {err}"
             ) from err
         ranks = {i.name: len(i.shape) for i in self.session.get_inputs()}
-        self.output_names = [o.name for o in self.session.get_outputs()]
-        check_signature(ranks, self.output_names, self.metadata)
+        check_signature(ranks, [o.name for o in self.session.get_outputs()], self.metadata)
+        self.output_names = list(map_outputs("uncertainty" in self.metadata.outputs))
+        """The outputs fetched: the maps (not the matching logits)."""
         self.input_names = list(ranks)
         self.model_id = f"{self.metadata.variant}-{_sha256(self.path)[:12]}"
         if self.options.warmup:

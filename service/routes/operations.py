@@ -41,7 +41,7 @@ async def model_info(state: State) -> ModelInfo:
         training_resolution=list(m.training_resolution),
         training_data=m.training_data,
         weights=m.weights,
-        outputs={k: OUTPUT_MEANINGS[k] for k in m.outputs},
+        outputs={k: OUTPUT_MEANINGS[k] for k in engine.output_names},
         execution=ExecutionInfo(
             path=str(choice.path),
             provider=choice.path.provider,
