@@ -13,6 +13,7 @@ Not part of CI (minutes; this machine is noisy: compare numbers within one run o
 """
 
 import argparse
+import gc
 import statistics
 import sys
 import tempfile
@@ -123,6 +124,8 @@ def speed(models: dict[str, Path], repeats: int) -> None:
                     f"| {name} | {size[0]}x{size[1]} | {refs} | {seconds:.3f} | {1 / seconds:.2f} "
                     f"| {ratio:.2f}x | {grids * 1000:.1f} | {growth:.2f} |"
                 )
+        del engine  # an idle OpenVINO session's threads would slow the next path down
+        gc.collect()
     for size in SIZES:
         seconds = torch_seconds(size, 2, repeats)
         if seconds is not None:
@@ -153,6 +156,8 @@ def accuracy(models: dict[str, Path], scenes: int) -> None:
             absrel = evaluate(predict, samples(), size, depth_range)["abs_rel"]
             base = fp32.setdefault(label, absrel)
             print(f"| {name} | {label} | {absrel:.4f} | {(absrel - base) / base:+.2%} |")
+        del predict
+        gc.collect()
 
 
 def cold_start(model: Path) -> None:

@@ -1,8 +1,10 @@
 """``mvs2d-export``: trace the network to ONNX under the contract in ``mvs2d_contract.onnx_io``.
 
-The graph has B, N, H and W dynamic (H, W multiples of 32), GridSample on 4-D tensors only, no
-matrix inverse, opset 17. The export verifies itself: ``onnx.checker``, then onnxruntime against
-PyTorch on random scenes at N = 1, 2, 5 and two resolutions; past the tolerance it fails loudly.
+The graph has B, N, H and W dynamic (H, W multiples of 32), GridSample on 4-D tensors only,
+opset 17, and takes the epipolar sampling grids as inputs (``mvs2d_contract.sampling``). The
+export verifies itself: ``onnx.checker``, then onnxruntime against PyTorch on random scenes at
+N = 1, 2, 5 and two resolutions; past the tolerance it fails loudly. Then it measures the
+reduced-precision paths and records them in the file (``model_export.validation``).
 """
 
 import argparse

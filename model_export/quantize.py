@@ -1,8 +1,8 @@
 """An int8 engine: static QDQ quantisation of the convolutions, per-channel int8 weights and
 uint8 activations, calibrated on rendered scenes (onnxruntime.quantization).
 
-On this CPU (AVX-512 VNNI) it runs 1.6-1.9x faster than fp32. Whether it is accurate enough
-depends on the weights: check every twin with benchmarks/quantize_int8.py (docs/engine.md).
+``mvs2d-export --int8`` writes the twin and records its measured accuracy in it
+(``model_export.validation``); docs/engine.md has the numbers for the bundled model.
 """
 
 import tempfile

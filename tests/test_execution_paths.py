@@ -140,3 +140,18 @@ def test_explicit_paths_that_cannot_be_had_stop_the_server(exported_models) -> N
         )
         assert done.returncode == 2, done.stderr
         assert message in done.stderr
+
+
+def test_the_compile_cache_is_written_and_reused(exported_models, tmp_path) -> None:
+    """``cache_dir`` holds OpenVINO's compiled model after the first load; a second engine loads
+    from it (the folder gains nothing)."""
+    model = exported_models("scannet")
+    options = EngineOptions(
+        warmup=False, provider="openvino", precision="fp32", cache_dir=str(tmp_path)
+    )
+    _skip_unless_available(ExecutionPath("openvino", "fp32"), _float_metadata(exported_models))
+    DepthEngine(model, options)
+    cached = sorted(p.name for p in tmp_path.iterdir())
+    assert cached, "OpenVINO wrote no compiled model"
+    DepthEngine(model, options)
+    assert sorted(p.name for p in tmp_path.iterdir()) == cached
