@@ -137,21 +137,24 @@ def choose_path(metadata: ModelMetadata, provider: str, precision: str) -> PathC
             if reason is None and precision == "auto" and not is_validated(path, metadata):
                 reason = _unvalidated_reason(path, metadata)
             if reason is None:
-                asked = f"asked {provider}/{precision}"
-                why = f"{asked}; " + "; ".join(refused) if refused else asked
-                return PathChoice(path, why, recorded_validation(path, metadata))
+                notes = [f"asked {provider}/{precision}", *refused]
+                if not is_validated(path, metadata):
+                    notes.append(
+                        f"{path} is served as asked: {_unvalidated_reason(path, metadata)}"
+                    )
+                return PathChoice(path, "; ".join(notes), recorded_validation(path, metadata))
             refused.append(f"{path}: {reason}")
-    raise PathUnavailable(f"no execution path for {provider}/{precision}: " + "; ".join(refused))
+    hint = " (name the precision to serve an unvalidated path)" if precision == "auto" else ""
+    raise PathUnavailable(
+        f"no execution path for {provider}/{precision}: " + "; ".join(refused) + hint
+    )
 
 
 def _unvalidated_reason(path: ExecutionPath, metadata: ModelMetadata) -> str:
     record = recorded_validation(path, metadata)
     if record is None:
-        return "not validated for this model (no record in its metadata; ask for it explicitly)"
-    return (
-        f"recorded AbsRel change {record['absrel_change']:+.2%} exceeds "
-        f"{MAX_ABSREL_CHANGE:.0%} (ask for it explicitly)"
-    )
+        return "not validated for this model (no record in its metadata)"
+    return f"recorded AbsRel change {record['absrel_change']:+.2%} exceeds {MAX_ABSREL_CHANGE:.0%}"
 
 
 def session_options(

@@ -31,6 +31,7 @@ def test_int8_twin(tmp_path: Path, exported_models) -> None:
     engine = DepthEngine(out, EngineOptions(warmup=False, provider="cpu", precision="int8"))
     assert "int8 QDQ" in engine.metadata.weights and engine.metadata.variant == "scannet"
     assert engine.metadata.quantization == "int8" and engine.path_name == "cpu/int8"
+    assert "cpu/int8 is served as asked: not validated for this model" in engine.choice.reason
     result = engine.estimate(example_query(working_resolution=(96, 128)))
     assert result.depth.shape == (480, 640) and np.isfinite(result.depth).all()
     assert out.stat().st_size < 0.4 * exported_models("scannet").stat().st_size
