@@ -83,7 +83,12 @@ def test_graph_contract(exported_models) -> None:
         "grid_layer2",
         "outside_layer2",
     ]
-    assert [o.name for o in graph.graph.output] == ["depth", "confidence", "uncertainty"]
+    assert [o.name for o in graph.graph.output] == [
+        "depth",
+        "confidence",
+        "uncertainty",
+        "matching_logits_layer2",
+    ]
     dims = {
         i.name: [d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim]
         for i in graph.graph.input
@@ -100,7 +105,7 @@ def test_graph_contract(exported_models) -> None:
         metadata.num_hypotheses,
         metadata.trained_views,
     ) == ("dtu", "mm", 96, 5)
-    assert metadata.outputs == ("depth", "confidence", "uncertainty")
+    assert metadata.outputs == ("depth", "confidence", "uncertainty", "matching_logits_layer2")
 
 
 def test_metadata_is_validated() -> None:
@@ -115,7 +120,7 @@ def test_metadata_is_validated() -> None:
         (192, 256),
         "synthetic",
         "w",
-        ("depth", "confidence"),
+        ("depth", "confidence", "matching_logits_layer2"),
         (8,),
         tuple(range(1, 33)),
     ).to_props()
@@ -132,6 +137,8 @@ def test_metadata_is_validated() -> None:
         ModelMetadata.from_props(dict(good, hypotheses="[1.0, 2.0]"))
     with pytest.raises(ContractError, match="attention_strides do not match"):
         ModelMetadata.from_props(dict(good, attention_strides="8,16"))
+    with pytest.raises(ContractError, match="outputs \\['depth', 'confidence'\\] do not match"):
+        ModelMetadata.from_props(dict(good, outputs="depth,confidence"))
     with pytest.raises(ContractError, match="quantization 'fp8'"):
         ModelMetadata.from_props(dict(good, quantization="fp8"))
 
@@ -196,7 +203,7 @@ def test_export_command_on_our_checkpoint(tmp_path: Path, capsys) -> None:
     assert (metadata.weights, metadata.depth_unit, metadata.outputs) == (
         "formula",
         "mm",
-        ("depth", "confidence", "uncertainty"),
+        ("depth", "confidence", "uncertainty", "matching_logits_layer2"),
     )
 
 
