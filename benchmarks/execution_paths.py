@@ -32,10 +32,11 @@ from live_server import running_server  # noqa: E402
 from model_export.evaluation import (  # noqa: E402
     evaluate,
     onnx_predictor,
+    read_metadata,
     synthetic_test_split,
 )
 from model_export.export import random_inputs  # noqa: E402
-from model_export.validation import HIGH_RESOLUTION, read_metadata, validation_data  # noqa: E402
+from model_export.validation import HIGH_RESOLUTION, validation_data  # noqa: E402
 from mvs2d_contract.runtime import (  # noqa: E402
     ExecutionPath,
     openvino_device,
@@ -151,7 +152,7 @@ def accuracy(models: dict[str, Path], scenes: int) -> None:
     )
     fp32 = {}
     for name, model in models.items():
-        predict = onnx_predictor(model, ExecutionPath(*name.split("/")), threads=2)
+        predict, _ = onnx_predictor(model, ExecutionPath(*name.split("/")), threads=2)
         for label, (size, samples) in data.items():
             absrel = evaluate(predict, samples(), size, depth_range)["abs_rel"]
             base = fp32.setdefault(label, absrel)

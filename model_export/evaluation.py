@@ -15,6 +15,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import onnx
 import torch
 import torch.nn.functional as F
 
@@ -25,9 +26,15 @@ from model_export.metrics import METRIC_NAMES, depth_metrics, mean_metrics
 from model_export.mvs2d import MVS2D, inverse_depth_range
 from model_export.official import load_official_checkpoint
 from model_export.plane_sweep import plane_sweep_depth
-from mvs2d_contract import POSE_CONVENTIONS, scale_intrinsics, to_world_to_camera
+from mvs2d_contract import POSE_CONVENTIONS, ContractError, scale_intrinsics, to_world_to_camera
 from mvs2d_contract.onnx_io import ModelMetadata, graph_feed
-from mvs2d_contract.runtime import ExecutionPath, create_session, session_options
+from mvs2d_contract.runtime import (
+    ExecutionPath,
+    PathUnavailable,
+    create_session,
+    session_options,
+    unavailable_reason,
+)
 
 
 @dataclass
@@ -44,11 +51,15 @@ class Sample:
 
 
 def synthetic_test_split(count: int, size: tuple[int, int], views: int = 3) -> Iterator[Sample]:
-    dataset = SyntheticDataset("test", count, views, size)
+    return rendered_samples(SyntheticDataset("test", count, views, size), "synthetic")
+
+
+def rendered_samples(dataset: SyntheticDataset, prefix: str) -> Iterator[Sample]:
+    """The samples of a rendered dataset, named ``prefix-<index>``."""
     for index in range(len(dataset)):
         s = dataset[index]
         yield Sample(
-            f"synthetic-{index}",
+            f"{prefix}-{index}",
             s["images"],
             s["intrinsics"],
             s["world_to_camera"],
@@ -96,18 +107,31 @@ def network_predictor(model: MVS2D) -> Predictor:
     return predict
 
 
-def onnx_predictor(path: Path, execution: ExecutionPath, threads: int = 0) -> Predictor:
+def read_metadata(path: Path) -> ModelMetadata:
+    """The contract metadata of an exported model file (its graph is not loaded)."""
+    model = onnx.load(str(path), load_external_data=False)
+    return ModelMetadata.from_props({p.key: p.value for p in model.metadata_props})
+
+
+def onnx_predictor(
+    path: Path, execution: ExecutionPath, threads: int = 0
+) -> tuple[Predictor, ModelMetadata]:
     """An exported model run by onnxruntime on ``execution`` (as the service runs it: the grids
-    built in float64 from the cameras, ``mvs2d_contract.runtime``'s session)."""
+    built in float64 from the cameras, ``mvs2d_contract.runtime``'s session), and its metadata.
+
+    Raises ``PathUnavailable`` where this machine or this model cannot run ``execution``."""
+    metadata = read_metadata(path)
+    reason = unavailable_reason(execution, metadata)
+    if reason is not None:
+        raise PathUnavailable(f"{execution} cannot run {path.name} here: {reason}")
     session = create_session(str(path), execution, session_options(execution, threads))
-    metadata = ModelMetadata.from_props(dict(session.get_modelmeta().custom_metadata_map))
 
     def predict(*inputs: torch.Tensor) -> torch.Tensor:
         arrays = tuple(np.ascontiguousarray(t.numpy()) for t in inputs)
         depth = session.run(["depth"], graph_feed(metadata, *arrays))[0]
         return torch.from_numpy(depth)
 
-    return predict
+    return predict, metadata
 
 
 def plane_sweep_predictor(min_depth: float, max_depth: float, count: int) -> Predictor:
@@ -139,6 +163,40 @@ def evaluate(
     return mean_metrics(per_sample)
 
 
+@dataclass(frozen=True)
+class Method:
+    """One row group of the table: a predictor and what it was made for."""
+
+    name: str
+    predict: Predictor
+    size: tuple[int, int]
+    """Default working size (H, W): the training resolution."""
+    depth_range: tuple[float, float]
+    num_hypotheses: int
+
+    @classmethod
+    def of_model(cls, name: str, model: MVS2D) -> "Method":
+        c = model.config
+        return cls(
+            name,
+            network_predictor(model),
+            c.training_resolution,
+            (c.min_depth, c.max_depth),
+            c.num_hypotheses,
+        )
+
+    @classmethod
+    def of_onnx(cls, name: str, path: Path, execution: ExecutionPath) -> "Method":
+        predict, m = onnx_predictor(path, execution)
+        return cls(
+            f"{name} ({execution})",
+            predict,
+            m.training_resolution,
+            (m.min_depth, m.max_depth),
+            m.num_hypotheses,
+        )
+
+
 def format_table(rows: list[tuple[str, str, dict[str, float]]]) -> str:
     """A Markdown table: method, dataset, then every metric."""
     header = "| method | data | " + " | ".join(METRIC_NAMES) + " |"
@@ -167,6 +225,14 @@ def main(argv: list[str] | None = None) -> int:
         default=[],
         metavar="NAME=PATH:VARIANT",
         help="an original release model.pth (repeatable)",
+    )
+    parser.add_argument(
+        "--onnx",
+        action="append",
+        default=[],
+        metavar="NAME=PATH[@PROVIDER/PRECISION]",
+        help="an exported model run by onnxruntime on one execution path, as the service runs it "
+        "(default cpu/fp32; e.g. @openvino/bf16; repeatable)",
     )
     parser.add_argument("--plane-sweep", action="store_true", help="add the plane-sweep baseline")
     parser.add_argument(
@@ -202,39 +268,45 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", type=Path, help="write the results here too")
     args = parser.parse_args(argv)
 
-    methods: list[tuple[str, Predictor, MVS2D | None]] = []
+    methods: list[Method] = []
     for spec in args.checkpoint:
         name, _, path = spec.partition("=")
-        model = load_checkpoint(path)
-        methods.append((name, network_predictor(model), model))
+        methods.append(Method.of_model(name, load_checkpoint(path)))
     for spec in args.official_checkpoint:
         name, _, rest = spec.partition("=")
         path, _, variant = rest.rpartition(":")
-        model = load_official_checkpoint(path, variant)
-        methods.append((name, network_predictor(model), model))
-    reference_model = methods[0][2] if methods else None
-    config = reference_model.config if reference_model else None
+        methods.append(Method.of_model(name, load_official_checkpoint(path, variant)))
+    for spec in args.onnx:
+        name, _, rest = spec.partition("=")
+        path, _, execution = rest.partition("@")
+        provider, _, precision = (execution or "cpu/fp32").partition("/")
+        try:
+            methods.append(Method.of_onnx(name, Path(path), ExecutionPath(provider, precision)))
+        except ContractError as err:
+            parser.error(f"--onnx {spec}: {err}")
     if args.plane_sweep:
-        low, high, count = (
-            (config.min_depth, config.max_depth, config.num_hypotheses)
-            if config
-            else (0.3, 10.1, 32)
+        first = methods[0] if methods else None
+        low, high = first.depth_range if first else (0.3, 10.1)
+        count = first.num_hypotheses if first else 32
+        methods.append(
+            Method(
+                "plane-sweep NCC",
+                plane_sweep_predictor(low, high, count),
+                (192, 256),
+                (low, high),
+                count,
+            )
         )
-        methods.append(("plane-sweep NCC", plane_sweep_predictor(low, high, count), None))
     if not methods:
         parser.error(
-            "nothing to evaluate: give --checkpoint, --official-checkpoint or --plane-sweep"
+            "nothing to evaluate: give --checkpoint, --official-checkpoint, --onnx or --plane-sweep"
         )
     if not args.synthetic and not args.scannet:
         parser.error("no data: give --synthetic N and/or --scannet FOLDER")
     rows = []
-    for name, predict, model in methods:
-        size = (
-            tuple(args.size)
-            if args.size
-            else (model.config.training_resolution if model else (192, 256))
-        )
-        depth_range = (model.config.min_depth, model.config.max_depth) if model else (0.3, 10.1)
+    for method in methods:
+        name, predict, depth_range = method.name, method.predict, method.depth_range
+        size = tuple(args.size) if args.size else method.size
         if args.synthetic:
             metrics = evaluate(
                 predict, synthetic_test_split(args.synthetic, size), size, depth_range

@@ -18,7 +18,14 @@ from pathlib import Path
 import onnx
 
 from model_export.data.synthetic import SyntheticDataset
-from model_export.evaluation import Sample, evaluate, onnx_predictor, scannet_folder
+from model_export.evaluation import (
+    Sample,
+    evaluate,
+    onnx_predictor,
+    read_metadata,
+    rendered_samples,
+    scannet_folder,
+)
 from model_export.training.datasets import VALIDATION_SEED_BASE
 from mvs2d_contract.onnx_io import ModelMetadata
 from mvs2d_contract.runtime import ExecutionPath, unavailable_reason
@@ -32,11 +39,6 @@ REFERENCE_PATH = ExecutionPath("cpu", "fp32")
 VALIDATION_VIEWS = 3
 HIGH_RESOLUTION = (480, 640)
 """Validated too where the model trains smaller: callers ask for it, and bf16 loses most there."""
-
-
-def read_metadata(path: Path) -> ModelMetadata:
-    model = onnx.load(str(path), load_external_data=False)
-    return ModelMetadata.from_props({p.key: p.value for p in model.metadata_props})
 
 
 def write_validation(path: Path, validation: dict) -> None:
@@ -84,15 +86,7 @@ def validation_data(
 
 def _rendered(scenes: int, size: tuple[int, int]) -> Iterator[Sample]:
     dataset = SyntheticDataset("train", scenes, VALIDATION_VIEWS, size, offset=VALIDATION_SEED_BASE)
-    for index in range(scenes):
-        s = dataset[index]
-        yield Sample(
-            f"validation-{index}",
-            s["images"],
-            s["intrinsics"],
-            s["world_to_camera"],
-            s["depths"][0].numpy(),
-        )
+    return rendered_samples(dataset, "validation")
 
 
 def validate_precisions(
@@ -110,7 +104,7 @@ def validate_precisions(
     metadata = read_metadata(candidate)
     depth_range = (metadata.min_depth, metadata.max_depth)
     data = validation_data(metadata, scenes, frames)
-    baseline = onnx_predictor(reference, REFERENCE_PATH)
+    baseline, _ = onnx_predictor(reference, REFERENCE_PATH)
     fp32 = {
         name: evaluate(baseline, samples(), size, depth_range)
         for name, (size, samples) in data.items()
@@ -121,7 +115,7 @@ def validate_precisions(
         if reason is not None:
             skipped.append(f"{path}: not measured ({reason})")
             continue
-        predict = onnx_predictor(candidate, path)
+        predict, _ = onnx_predictor(candidate, path)
         per_data = {}
         for name, (size, samples) in data.items():
             reduced = evaluate(predict, samples(), size, depth_range)["abs_rel"]

@@ -4,6 +4,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from model_export.checkpoint import save_checkpoint
 from model_export.evaluation import main as eval_main
@@ -44,3 +45,21 @@ def test_eval_table_and_json(tmp_path: Path, capsys) -> None:
     assert sweep["abs_rel"] < 0.8 and sweep["delta_1.25"] > 0.35
     assert sweep["delta_1.25"] > random_net["delta_1.25"]
     assert all(np.isfinite(r["rmse"]) for r in rows)
+
+
+def test_eval_runs_an_exported_model_on_an_execution_path(tmp_path: Path, capsys) -> None:
+    """``--onnx NAME=PATH@provider/precision``: the bundled model on the sample scene, as the
+    service runs it; a path that cannot run stops with its reason."""
+    from service.settings import BUNDLED_MODEL
+
+    out = tmp_path / "results.json"
+    args = ["--onnx", f"bundled={BUNDLED_MODEL}@cpu/fp32", "--scannet", str(EXAMPLE)]
+    args += ["--frames", "0", "1", "2", "--pose-convention", "camera_to_world", "--json", str(out)]
+    assert eval_main(args) == 0
+    assert "| bundled (cpu/fp32) | room |" in capsys.readouterr().out
+    # the bundled model on its sample scene: AbsRel 0.071 at its default working size
+    assert abs(json.loads(out.read_text())[0]["abs_rel"] - 0.0713) < 0.002
+    with pytest.raises(SystemExit) as stopped:
+        eval_main(["--onnx", f"bundled={BUNDLED_MODEL}@cpu/bf16", "--scannet", str(EXAMPLE)])
+    assert stopped.value.code == 2
+    assert "bf16 runs on the openvino provider only" in capsys.readouterr().err
