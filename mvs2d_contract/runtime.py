@@ -62,18 +62,30 @@ class PathChoice:
 
 
 @cache
-def openvino_device() -> ort.OrtEpDevice | None:
-    """The OpenVINO plugin's CPU device, registered once per process; None where the plugin is
-    not installed."""
+def _openvino() -> tuple[ort.OrtEpDevice | None, str]:
+    """(the OpenVINO plugin's CPU device, registered once per process, or None; why not)."""
     try:
         import onnxruntime_ep_openvino
     except ImportError:
-        return None
-    ort.register_execution_provider_library(OPENVINO_EP, onnxruntime_ep_openvino.get_library_path())
+        return None, (
+            "the OpenVINO execution provider is not installed "
+            "(pip install onnxruntime-ep-openvino; it is part of the serve extra on x86-64)"
+        )
+    try:
+        ort.register_execution_provider_library(
+            OPENVINO_EP, onnxruntime_ep_openvino.get_library_path()
+        )
+    except Exception as err:  # a plugin built for another onnxruntime or platform
+        return None, f"the OpenVINO execution provider does not load: {err}"
     for device in ort.get_ep_devices():
         if device.ep_name == OPENVINO_EP and device.ep_metadata.get("ov_device") == "CPU":
-            return device
-    return None
+            return device, ""
+    return None, "the OpenVINO execution provider offers no CPU device"
+
+
+def openvino_device() -> ort.OrtEpDevice | None:
+    """The OpenVINO plugin's CPU device; None where it is not installed or does not load."""
+    return _openvino()[0]
 
 
 def openvino_has_bf16() -> bool:
@@ -94,10 +106,7 @@ def unavailable_reason(path: ExecutionPath, metadata: ModelMetadata) -> str | No
         held = "an int8 (QDQ) model" if int8_file else "a float model"
         return f"the model file is {held}; precision {path.precision} needs the other kind"
     if path.provider == "openvino" and openvino_device() is None:
-        return (
-            "the OpenVINO execution provider is not installed "
-            "(pip install onnxruntime-ep-openvino; it is part of the serve extra on x86-64)"
-        )
+        return _openvino()[1]
     if path.precision == "bf16" and (path.provider != "openvino" or not openvino_has_bf16()):
         if path.provider != "openvino":
             return "bf16 runs on the openvino provider only"
