@@ -9,6 +9,7 @@ median scaling over pixels whose ground truth is inside the model's depth range.
 import argparse
 import json
 import sys
+import zlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -20,6 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from model_export.checkpoint import load_checkpoint
+from model_export.data.pose_noise import perturb_references
 from model_export.data.synthetic import SyntheticDataset
 from model_export.inputs import network_inputs
 from model_export.metrics import METRIC_NAMES, depth_metrics, mean_metrics
@@ -36,6 +38,9 @@ from mvs2d_contract.runtime import (
     unavailable_reason,
 )
 
+SCENE_KINDS = ("room", "clutter")
+"""Rendered scene kinds, by the renderer's ``kind`` index."""
+
 
 @dataclass
 class Sample:
@@ -48,6 +53,8 @@ class Sample:
     intrinsics: torch.Tensor
     world_to_camera: torch.Tensor
     depth: np.ndarray
+    kind: str = ""
+    """``room`` or ``clutter`` for rendered scenes; empty for real frames."""
 
 
 def synthetic_test_split(count: int, size: tuple[int, int], views: int = 3) -> Iterator[Sample]:
@@ -64,6 +71,7 @@ def rendered_samples(dataset: SyntheticDataset, prefix: str) -> Iterator[Sample]
             s["intrinsics"],
             s["world_to_camera"],
             s["depths"][0].numpy(),
+            SCENE_KINDS[int(s["kind"])],
         )
 
 
@@ -144,9 +152,25 @@ def evaluate(
     samples: Iterator[Sample],
     size: tuple[int, int],
     depth_range: tuple[float, float],
+    pose_noise: tuple[float, float] | None = None,
 ) -> dict[str, float]:
-    """Mean per-image metrics of ``predict`` at working ``size`` (H, W)."""
-    per_sample = []
+    """Mean per-image metrics of ``predict`` at working ``size`` (H, W) (``pose_noise``: see
+    :func:`per_sample_metrics`)."""
+    scored = per_sample_metrics(predict, samples, size, depth_range, pose_noise)
+    return mean_metrics([metrics for _, metrics in scored])
+
+
+def per_sample_metrics(
+    predict: Predictor,
+    samples: Iterator[Sample],
+    size: tuple[int, int],
+    depth_range: tuple[float, float],
+    pose_noise: tuple[float, float] | None = None,
+) -> list[tuple[Sample, dict[str, float]]]:
+    """Each sample with its metrics. ``pose_noise`` (degrees, metres): the references' poses are
+    perturbed by that much before the network sees them (the same perturbation for a sample
+    every time: seeded by its name); the ground truth is untouched."""
+    scored = []
     for sample in samples:
         own_size = tuple(sample.images.shape[-2:])
         images = (
@@ -155,12 +179,16 @@ def evaluate(
             else sample.images
         )
         k = torch.from_numpy(scale_intrinsics(sample.intrinsics.numpy(), own_size, size)).float()
-        inputs = network_inputs(images[None], k[None], sample.world_to_camera[None])
+        poses = sample.world_to_camera
+        if pose_noise is not None:
+            rng = np.random.default_rng(zlib.crc32(sample.name.encode()))
+            poses = torch.from_numpy(perturb_references(poses.numpy(), *pose_noise, rng))
+        inputs = network_inputs(images[None], k[None], poses[None])
         depth = predict(*inputs)[0, 0].float().numpy()
         gt = sample.depth
         depth = cv2.resize(depth, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_NEAREST_EXACT)
-        per_sample.append(depth_metrics(depth, gt, *depth_range))
-    return mean_metrics(per_sample)
+        scored.append((sample, depth_metrics(depth, gt, *depth_range)))
+    return scored
 
 
 @dataclass(frozen=True)
@@ -206,6 +234,60 @@ def format_table(rows: list[tuple[str, str, dict[str, float]]]) -> str:
             f"| {method} | {data} | " + " | ".join(f"{metrics[n]:.3f}" for n in METRIC_NAMES) + " |"
         )
     return "\n".join(lines)
+
+
+def _resolutions(text: str) -> list[tuple[int, int]]:
+    try:
+        sizes = [tuple(int(v) for v in item.split("x")) for item in text.split(",")]
+    except ValueError:
+        sizes = []
+    if not sizes or any(len(s) != 2 or min(s) <= 0 for s in sizes):
+        raise argparse.ArgumentTypeError(f"expected HxW[,HxW...], got {text!r}")
+    return sizes
+
+
+def _pose_noise(text: str) -> tuple[float, float]:
+    try:
+        degrees, metres = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected DEG,METRES, got {text!r}") from None
+    if degrees < 0 or metres < 0:
+        raise argparse.ArgumentTypeError(f"pose noise must be >= 0, got {text!r}")
+    return degrees, metres
+
+
+def _method_rows(
+    method: Method,
+    args: argparse.Namespace,
+    size: tuple[int, int],
+    noise: tuple[float, float] | None,
+) -> list[tuple[str, str, dict[str, float]]]:
+    """The table rows of one method at one working size and pose noise."""
+    suffix = f" at {size[0]}x{size[1]}" + (
+        f", poses +{noise[0]} deg / {noise[1]} m" if noise else ""
+    )
+    rows = []
+    if args.synthetic:
+        scored = per_sample_metrics(
+            method.predict,
+            synthetic_test_split(args.synthetic, size),
+            size,
+            method.depth_range,
+            noise,
+        )
+        groups = {f"synthetic test ({args.synthetic})": scored}
+        if args.by_kind:
+            for kind in SCENE_KINDS:
+                of_kind = [(s, m) for s, m in scored if s.kind == kind]
+                if of_kind:
+                    groups[f"synthetic test, {kind}s ({len(of_kind)})"] = of_kind
+        for label, group in groups.items():
+            rows.append((method.name, label + suffix, mean_metrics([m for _, m in group])))
+    for folder in args.scannet:
+        samples = scannet_folder(folder, args.frames[0], args.frames[1:], args.pose_convention)
+        metrics = evaluate(method.predict, samples, size, method.depth_range, noise)
+        rows.append((method.name, folder.name + suffix, metrics))
+    return rows
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -258,12 +340,30 @@ def main(argv: list[str] | None = None) -> int:
         default="world_to_camera",
         choices=POSE_CONVENTIONS,
     )
-    parser.add_argument(
+    sizes = parser.add_mutually_exclusive_group()
+    sizes.add_argument(
         "--size",
         type=int,
         nargs=2,
         metavar=("H", "W"),
         help="working size (default: training size)",
+    )
+    sizes.add_argument(
+        "--resolutions",
+        type=_resolutions,
+        metavar="HxW,HxW",
+        help="several working sizes, one row each (synthetic scenes are rendered at each)",
+    )
+    parser.add_argument(
+        "--pose-noise",
+        type=_pose_noise,
+        metavar="DEG,METRES",
+        help="also rows with every reference turned by DEG degrees and moved by METRES",
+    )
+    parser.add_argument(
+        "--by-kind",
+        action="store_true",
+        help="also synthetic rows per scene kind (rooms, clutter)",
     )
     parser.add_argument("--json", type=Path, help="write the results here too")
     args = parser.parse_args(argv)
@@ -303,19 +403,13 @@ def main(argv: list[str] | None = None) -> int:
         )
     if not args.synthetic and not args.scannet:
         parser.error("no data: give --synthetic N and/or --scannet FOLDER")
+    noises = [None] + ([args.pose_noise] if args.pose_noise else [])
     rows = []
     for method in methods:
-        name, predict, depth_range = method.name, method.predict, method.depth_range
-        size = tuple(args.size) if args.size else method.size
-        if args.synthetic:
-            metrics = evaluate(
-                predict, synthetic_test_split(args.synthetic, size), size, depth_range
-            )
-            rows.append((name, f"synthetic test ({args.synthetic})", metrics))
-        for folder in args.scannet:
-            samples = scannet_folder(folder, args.frames[0], args.frames[1:], args.pose_convention)
-            rows.append((name, folder.name, evaluate(predict, samples, size, depth_range)))
-        print(f"evaluated {name}", file=sys.stderr)
+        for size in args.resolutions or [tuple(args.size) if args.size else method.size]:
+            for noise in noises:
+                rows += _method_rows(method, args, size, noise)
+        print(f"evaluated {method.name}", file=sys.stderr)
     print(format_table(rows))
     if args.json:
         args.json.write_text(

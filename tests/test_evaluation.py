@@ -36,7 +36,7 @@ def test_eval_table_and_json(tmp_path: Path, capsys) -> None:
     args += ["--pose-convention", "camera_to_world", "--size", "96", "128", "--json", str(out)]
     assert eval_main(args) == 0
     table = capsys.readouterr().out
-    assert "| deterministic | room |" in table and "| plane-sweep NCC |" in table
+    assert "| deterministic | room at 96x128 |" in table and "| plane-sweep NCC |" in table
     rows = json.loads(out.read_text())
     assert [r["method"] for r in rows] == ["deterministic", "plane-sweep NCC"]
     # the plane sweep finds real structure: far better than its worst case, and better than
@@ -56,10 +56,32 @@ def test_eval_runs_an_exported_model_on_an_execution_path(tmp_path: Path, capsys
     args = ["--onnx", f"bundled={BUNDLED_MODEL}@cpu/fp32", "--scannet", str(EXAMPLE)]
     args += ["--frames", "0", "1", "2", "--pose-convention", "camera_to_world", "--json", str(out)]
     assert eval_main(args) == 0
-    assert "| bundled (cpu/fp32) | room |" in capsys.readouterr().out
+    assert "| bundled (cpu/fp32) | room at 192x256 |" in capsys.readouterr().out
     # the bundled model on its sample scene: AbsRel 0.071 at its default working size
     assert abs(json.loads(out.read_text())[0]["abs_rel"] - 0.0713) < 0.002
     with pytest.raises(SystemExit) as stopped:
         eval_main(["--onnx", f"bundled={BUNDLED_MODEL}@cpu/bf16", "--scannet", str(EXAMPLE)])
     assert stopped.value.code == 2
     assert "bf16 runs on the openvino provider only" in capsys.readouterr().err
+
+
+def test_eval_resolutions_pose_noise_and_kinds(tmp_path: Path) -> None:
+    """One row per resolution, clean and with pose noise, and per scene kind; noisy poses
+    change the network's answer, kinds partition the split."""
+    save_checkpoint(deterministic_model("scannet"), tmp_path / "m.safetensors")
+    out = tmp_path / "results.json"
+    args = ["--checkpoint", f"net={tmp_path / 'm.safetensors'}", "--synthetic", "3", "--by-kind"]
+    args += ["--resolutions", "64x96,96x128", "--pose-noise", "1,0.02", "--json", str(out)]
+    assert eval_main(args) == 0
+    rows = {r["data"]: r for r in json.loads(out.read_text())}
+    clean, noisy = (
+        "synthetic test (3) at 64x96",
+        "synthetic test (3) at 64x96, poses +1.0 deg / 0.02 m",
+    )
+    assert {clean, noisy, "synthetic test (3) at 96x128"} <= set(rows)
+    assert rows[clean]["abs_rel"] != rows[noisy]["abs_rel"]
+    kinds = [d for d in rows if d.startswith("synthetic test, ") and d.endswith("at 64x96")]
+    counts = [int(d.split("(")[1].split(")")[0]) for d in kinds]
+    assert len(kinds) == 2 and sum(counts) == 3
+    with pytest.raises(SystemExit):
+        eval_main(["--plane-sweep", "--synthetic", "1", "--pose-noise", "1"])

@@ -152,3 +152,21 @@ def test_sampling_grids_follow_the_release_conventions() -> None:
     np.testing.assert_allclose(grid[0, 0, 1, 3, :, 0], xs, atol=1e-6)
     assert grid[0, 0, 0, 11, 15].tolist() == [1.0, 1.0] and not outside[0, 0].any()
     assert outside[0, 1].all()
+
+
+def test_pose_noise_moves_references_by_exactly_what_is_asked() -> None:
+    from model_export.data.pose_noise import perturb_references
+    from mvs2d_contract import validate_poses
+
+    rng = np.random.default_rng(0)
+    poses = np.repeat(np.eye(4)[None], 3, axis=0)
+    poses[1:, :3, 3] = [[0.1, 0, 0], [0, 0.2, 0.1]]
+    noisy = perturb_references(poses, 1.0, 0.02, rng)
+    validate_poses(noisy)
+    np.testing.assert_array_equal(noisy[0], poses[0])
+    for view in (1, 2):
+        relative = noisy[view, :3, :3] @ poses[view, :3, :3].T
+        angle = np.degrees(np.arccos((np.trace(relative) - 1) / 2))
+        centre = lambda p: -p[:3, :3].T @ p[:3, 3]  # noqa: E731
+        moved = np.linalg.norm(centre(noisy[view]) - centre(poses[view]))
+        assert abs(angle - 1.0) < 1e-6 and abs(moved - 0.02) < 1e-9
