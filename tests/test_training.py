@@ -28,10 +28,25 @@ TINY = dict(
 )
 
 
-def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path: Path) -> None:
-    straight = train(TrainConfig(**TINY, out_dir=str(tmp_path / "a")))
-    train(TrainConfig(**dict(TINY, steps=2), out_dir=str(tmp_path / "b")))
-    resumed = train(TrainConfig(**TINY, out_dir=str(tmp_path / "b")), resume=True)
+@pytest.mark.parametrize(
+    "schedule",
+    [
+        {},
+        {
+            "lr_schedule": "cosine",
+            "warmup_steps": 1,
+            "pose_noise_degrees": 2.0,
+            "pose_noise_metres": 0.05,
+        },
+    ],
+    ids=["constant", "cosine+pose-noise"],
+)
+def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path: Path, schedule: dict) -> None:
+    settings = dict(TINY, **schedule)
+    straight = train(TrainConfig(**settings, out_dir=str(tmp_path / "a")))
+    stopped = train(TrainConfig(**settings, out_dir=str(tmp_path / "b")), stop_at=2)
+    assert stopped.name == "last.pt" and not (tmp_path / "b" / "model.safetensors").exists()
+    resumed = train(TrainConfig(**settings, out_dir=str(tmp_path / "b")), resume=True)
     a, b = load_file(str(straight)), load_file(str(resumed))
     assert a.keys() == b.keys()
     for name in a:
@@ -143,3 +158,30 @@ def test_a_fine_tuned_checkpoint_says_what_it_started_from(tmp_path: Path) -> No
         "mvs2d-train from scratch, 1 steps of batch 1 on fresh synthetic scenes; "
         "then mvs2d-train 2 steps of batch 1 on fresh synthetic scenes"
     )
+
+
+def test_the_cosine_schedule_warms_up_and_decays() -> None:
+    from model_export.training.settings import learning_rate_at
+
+    config = TrainConfig(
+        steps=100, learning_rate=1e-3, lr_schedule="cosine", warmup_steps=10, min_lr_ratio=0.1
+    )
+    rates = [learning_rate_at(config, step) for step in range(100)]
+    assert rates[0] == pytest.approx(1e-4) and rates[9] == pytest.approx(1e-3)
+    assert all(a >= b for a, b in zip(rates[9:], rates[10:], strict=False))
+    assert rates[55] == pytest.approx(1e-3 * (0.1 + 0.9 * 0.5))
+    assert learning_rate_at(config, 100) == pytest.approx(1e-4)
+    assert learning_rate_at(TrainConfig(learning_rate=3e-4), 5000) == 3e-4
+    with pytest.raises(ValueError, match="lr_schedule must be one of"):
+        TrainConfig(lr_schedule="step")
+
+
+def test_pose_augmentation_keeps_the_source_and_is_seeded() -> None:
+    from model_export.training.objective import pose_augment
+
+    poses = torch.eye(4, dtype=torch.float64).repeat(2, 3, 1, 1)
+    poses[:, 1:, 0, 3] = 0.2
+    noisy = pose_augment(poses, 1.0, 0.02, seed=7)
+    assert torch.equal(noisy[:, 0], poses[:, 0]) and not torch.equal(noisy[:, 1:], poses[:, 1:])
+    assert torch.equal(noisy, pose_augment(poses, 1.0, 0.02, seed=7))
+    assert pose_augment(poses, 0.0, 0.0, seed=7) is poses

@@ -21,6 +21,12 @@ def main(argv: list[str] | None = None) -> int:
         "--snapshot", type=Path, help="only write out_dir/last.pt as fp16 safetensors here"
     )
     parser.add_argument(
+        "--stop-at",
+        type=int,
+        metavar="STEP",
+        help="save the run state after STEP and stop (a run split over sessions; --resume goes on)",
+    )
+    parser.add_argument(
         "--render-pool",
         type=int,
         metavar="WORKERS",
@@ -30,11 +36,12 @@ def main(argv: list[str] | None = None) -> int:
         kind = f.type if f.type in (int, float, str) else str
         parser.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind, default=None)
     args = vars(parser.parse_args(argv))
-    config_path, resume, snapshot_path, pool_workers = (
+    config_path, resume, snapshot_path, pool_workers, stop_at = (
         args.pop("config"),
         args.pop("resume"),
         args.pop("snapshot"),
         args.pop("render_pool"),
+        args.pop("stop_at"),
     )
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     config = load_train_config(config_path, args)
@@ -45,6 +52,6 @@ def main(argv: list[str] | None = None) -> int:
     if pool_workers is not None:
         rendered = render_pool(config, pool_workers)
         print(f"rendered {rendered} samples into {config.sample_cache}")
-    final = train(config, resume=resume)
+    final = train(config, resume=resume, stop_at=stop_at)
     print(f"wrote {final}")
     return 0

@@ -15,10 +15,10 @@ from model_export.inputs import network_inputs
 from model_export.mvs2d import MVS2D
 from model_export.official import load_official_checkpoint
 from model_export.training.datasets import training_dataset
-from model_export.training.objective import colour_augment, depth_loss
+from model_export.training.objective import colour_augment, depth_loss, pose_augment
 from model_export.training.precision import resolve_precision
 from model_export.training.provenance import checkpoint_metadata, starting_point
-from model_export.training.settings import TrainConfig
+from model_export.training.settings import TrainConfig, learning_rate_at
 from model_export.training.validation import validate
 
 log = logging.getLogger("mvs2d.train")
@@ -47,8 +47,11 @@ class _StepSampler(torch.utils.data.Sampler[int]):
         return len(self.indices)
 
 
-def train(config: TrainConfig, resume: bool = False) -> Path:
-    """Run (or resume) training; returns the path of the final safetensors checkpoint."""
+def train(config: TrainConfig, resume: bool = False, stop_at: int | None = None) -> Path:
+    """Run (or resume) training; returns the path of the final safetensors checkpoint.
+
+    ``stop_at``: save the run state after that step and return its path (``last.pt``) instead,
+    for a run split over sessions; ``resume`` goes on from there with the same schedule."""
     out = Path(config.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -88,7 +91,12 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         data_wait += time.perf_counter() - fetch_start
         generator = torch.Generator().manual_seed(step)
         images = colour_augment(batch["images"], generator).to(device)
-        inputs = network_inputs(images, batch["intrinsics"], batch["world_to_camera"])
+        poses = pose_augment(
+            batch["world_to_camera"], config.pose_noise_degrees, config.pose_noise_metres, step
+        )
+        inputs = network_inputs(images, batch["intrinsics"], poses)
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate_at(config, step)
         target = batch["depths"][:, :1].to(device)
         with torch.autocast(
             device.type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None
@@ -103,11 +111,21 @@ def train(config: TrainConfig, resume: bool = False) -> Path:
         progress.set_postfix(loss=f"{loss.item():.4f}")
         if step % config.log_every == 0:
             elapsed = time.perf_counter() - started
-            record = {"step": step, "loss": loss.item(), "seconds": elapsed, "data_wait": data_wait}
+            record = {
+                "step": step,
+                "loss": loss.item(),
+                "lr": optimizer.param_groups[0]["lr"],
+                "seconds": elapsed,
+                "data_wait": data_wait,
+            }
             log_file.write(json.dumps(record) + "\n")
             log_file.flush()
-        if step % config.checkpoint_every == 0 or step == config.steps:
+        if step % config.checkpoint_every == 0 or step in (config.steps, stop_at):
             _save_state(state_path, model, optimizer, step, start)
+        if step == stop_at:
+            log.info("stopped at step %d as asked; resume to go on", step)
+            progress.close()
+            return state_path
         if step % config.validate_every == 0 or step == config.steps:
             metrics = validate(model, config, device)
             log_file.write(json.dumps({"step": step, "validation": metrics}) + "\n")

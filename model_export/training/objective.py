@@ -1,7 +1,9 @@
-"""What training optimises: colour augmentation of a batch, and the depth loss."""
+"""What training optimises: colour and pose augmentation of a batch, and the depth loss."""
 
+import numpy as np
 import torch
 
+from model_export.data.pose_noise import perturb_references
 from model_export.mvs2d import MVS2D
 
 CONFIDENCE_CLAMP = {"dtu": (0.01, 50.0)}
@@ -22,6 +24,24 @@ def colour_augment(images: torch.Tensor, generator: torch.Generator) -> torch.Te
     images = (images - mean) * contrast + mean
     grey = images.mean(dim=2, keepdim=True)
     return ((images - grey) * saturation + grey).clamp(0, 1)
+
+
+def pose_augment(
+    world_to_camera: torch.Tensor, degrees: float, metres: float, seed: int
+) -> torch.Tensor:
+    """Each sample's references perturbed by uniform magnitudes up to (``degrees``, ``metres``)
+    in random directions (the paper's robust training); the source is kept.
+
+    world_to_camera: [B, V, 4, 4] float64; returns the same shape and dtype.
+    """
+    if degrees == 0 and metres == 0:
+        return world_to_camera
+    rng = np.random.default_rng(seed)
+    noisy = [
+        perturb_references(poses.numpy(), rng.uniform(0, degrees), rng.uniform(0, metres), rng)
+        for poses in world_to_camera.cpu()
+    ]
+    return torch.from_numpy(np.stack(noisy)).to(world_to_camera.dtype)
 
 
 def depth_loss(

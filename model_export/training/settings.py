@@ -1,8 +1,11 @@
 """The settings of a training run: defaults, then a TOML file, then command-line flags."""
 
+import math
 import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
+
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass(frozen=True)
@@ -11,6 +14,16 @@ class TrainConfig:
     steps: int = 1000
     batch_size: int = 4
     learning_rate: float = 2e-4
+    lr_schedule: str = "constant"
+    """``constant``, or ``cosine``: linear warm-up over ``warmup_steps``, then cosine decay to
+    ``min_lr_ratio`` x the rate at ``steps`` (a function of the step: resuming keeps it)."""
+    warmup_steps: int = 0
+    min_lr_ratio: float = 0.05
+    pose_noise_degrees: float = 0.0
+    """Augmentation: each training reference is turned by up to this many degrees..."""
+    pose_noise_metres: float = 0.0
+    """...and moved by up to this far (uniform magnitudes, random directions; the source is
+    kept; ``model_export.data.pose_noise``). The ground truth stays that of the true poses."""
     height: int = 192
     width: int = 256
     views: int = 3
@@ -31,6 +44,24 @@ class TrainConfig:
     """0: every sample a new scene; P > 0: training repeats the first P seeds (see sample_cache)."""
     sample_cache: str = ""
     """Folder of rendered samples (``SampleCache``); "" renders every sample anew."""
+
+    def __post_init__(self) -> None:
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if self.pose_noise_degrees < 0 or self.pose_noise_metres < 0:
+            raise ValueError("pose noise must be >= 0")
+
+
+def learning_rate_at(config: TrainConfig, step: int) -> float:
+    """The learning rate of (0-based) ``step``."""
+    if config.lr_schedule == "constant":
+        return config.learning_rate
+    if step < config.warmup_steps:
+        return config.learning_rate * (step + 1) / config.warmup_steps
+    span = max(1, config.steps - config.warmup_steps)
+    progress = min(1.0, (step - config.warmup_steps) / span)
+    floor = config.min_lr_ratio
+    return config.learning_rate * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
 def load_train_config(path: Path | None, overrides: dict[str, object]) -> TrainConfig:
