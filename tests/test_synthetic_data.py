@@ -7,6 +7,7 @@ import torch
 from model_export.data.render import cast_rays
 from model_export.data.synthetic import (
     TEST_SEED_BASE,
+    Framing,
     SampleCache,
     SyntheticDataset,
     draw_scene,
@@ -104,10 +105,68 @@ def test_the_cache_returns_exact_renders_and_reads_what_it_holds(tmp_path) -> No
         for key in rendered:
             assert torch.equal(cached[key], rendered[key]), key
     # a cached file is read, not rendered again: a changed file comes back changed
-    path = cache.path(5, 3, SIZE)
+    path = cache.path(5, 3, Framing(SIZE))
     assert path.parent.name == f"3v_48x64_{renderer_fingerprint()}"  # other code, other folder
     altered = torch.load(path, weights_only=True)
     altered["images"] = torch.zeros_like(altered["images"])
     torch.save(altered, path)
     assert float(dataset[0]["images"].abs().max()) == 0.0
     assert not list(tmp_path.rglob("*.tmp"))
+
+
+def test_a_window_of_a_large_camera_is_that_crop_of_its_frame() -> None:
+    """The crop/intrinsics consistency of scale-robust training: a 64x96 window of a 128x160
+    camera renders exactly the pixels of the whole 128x160 frame at the window's origin, with
+    the principal point shifted by that origin (same scene, same cameras)."""
+    from model_export.data.synthetic import window_origin
+
+    seed, window, full = 11, (64, 96), (128, 160)
+    whole = render_sample(seed, size=full, with_camera_effects=False)
+    crop = render_sample(seed, size=window, full_size=full, with_camera_effects=False)
+    y, x = window_origin(seed, Framing(window, full))
+    assert crop["window"].tolist() == [y, x, *full] and (y, x) != (0, 0)
+    torch.testing.assert_close(
+        crop["depths"],
+        whole["depths"][:, y : y + window[0], x : x + window[1]],
+        atol=1e-4,
+        rtol=1e-5,
+    )
+    torch.testing.assert_close(
+        crop["images"],
+        whole["images"][..., y : y + window[0], x : x + window[1]],
+        atol=2e-3,
+        rtol=0,
+    )
+    shifted = whole["intrinsics"].clone()
+    shifted[:, 0, 2] -= x
+    shifted[:, 1, 2] -= y
+    torch.testing.assert_close(crop["intrinsics"], shifted)
+    assert torch.equal(crop["world_to_camera"], whole["world_to_camera"])
+
+
+def test_steps_cycle_through_framings_and_the_pool_renders_each_once(tmp_path) -> None:
+
+    framings = (Framing((64, 64)), Framing((64, 64), (128, 128)))
+    dataset = SyntheticDataset(
+        "train",
+        8,
+        2,
+        (64, 64),
+        offset=5,
+        scene_pool=2,
+        framings=framings,
+        batch_size=2,
+        cache=SampleCache(tmp_path),
+    )
+    assert [str(dataset.framing(i)) for i in range(8)] == ["64x64"] * 2 + ["64x64@128x128"] * 2 + [
+        "64x64"
+    ] * 2 + ["64x64@128x128"] * 2
+    assert dataset.distinct_renders() == {
+        (5, framings[0]),
+        (6, framings[0]),
+        (5, framings[1]),
+        (6, framings[1]),
+    }
+    assert dataset[2]["window"][2:].tolist() == [128, 128]
+    names = {p.parent.name.split("_")[1:3] == ["64x64", "of"] for p in tmp_path.rglob("*.pt")}
+    assert names == {True}

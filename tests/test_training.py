@@ -28,19 +28,17 @@ TINY = dict(
 )
 
 
-@pytest.mark.parametrize(
-    "schedule",
-    [
-        {},
-        {
-            "lr_schedule": "cosine",
-            "warmup_steps": 1,
-            "pose_noise_degrees": 2.0,
-            "pose_noise_metres": 0.05,
-        },
-    ],
-    ids=["constant", "cosine+pose-noise"],
-)
+V2_SETTINGS = {
+    "lr_schedule": "cosine",
+    "warmup_steps": 1,
+    "pose_noise_degrees": 2.0,
+    "pose_noise_metres": 0.05,
+    "framings": "64x64, 64x64@128x128",
+}
+"""Weights v2's training: schedule, pose noise and windows of larger frames."""
+
+
+@pytest.mark.parametrize("schedule", [{}, V2_SETTINGS], ids=["v1", "v2-settings"])
 def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path: Path, schedule: dict) -> None:
     settings = dict(TINY, **schedule)
     straight = train(TrainConfig(**settings, out_dir=str(tmp_path / "a")))

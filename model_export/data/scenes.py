@@ -231,15 +231,31 @@ def _free(position: np.ndarray, layout: list) -> bool:
 
 
 def camera_group(
-    rng: np.random.Generator, scene: Scene, layout: list, views: int, size: tuple[int, int]
+    rng: np.random.Generator,
+    scene: Scene,
+    layout: list,
+    views: int,
+    size: tuple[int, int],
+    full_size: tuple[int, int] | None = None,
+    origin: tuple[int, int] = (0, 0),
 ) -> CameraGroup:
-    """A source camera and ``views - 1`` references in handheld-capture geometry."""
-    height, width = size
-    focal = 0.9 * width * rng.uniform(0.9, 1.1)
+    """A source camera and ``views - 1`` references in handheld-capture geometry.
+
+    ``full_size`` (H, W): the cameras are those of a ``full_size`` image, and each view is its
+    ``size`` window whose top-left pixel is ``origin`` (y, x) of the full image (K's principal
+    point shifted by ``origin``): full-resolution pixel scale at the window's cost. The draws
+    from ``rng`` are the same either way.
+    """
+    full_height, full_width = full_size or size
+    focal = 0.9 * full_width * rng.uniform(0.9, 1.1)
     k = np.array(
         [
-            [focal, 0, width / 2 * rng.uniform(0.97, 1.03) - 0.5],
-            [0, focal * rng.uniform(0.98, 1.02), height / 2 * rng.uniform(0.97, 1.03) - 0.5],
+            [focal, 0, full_width / 2 * rng.uniform(0.97, 1.03) - 0.5 - origin[1]],
+            [
+                0,
+                focal * rng.uniform(0.98, 1.02),
+                full_height / 2 * rng.uniform(0.97, 1.03) - 0.5 - origin[0],
+            ],
             [0, 0, 1],
         ]
     )

@@ -8,6 +8,7 @@ import functools
 import hashlib
 import multiprocessing
 import os
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,52 @@ from model_export.data.scenes import (
 )
 
 TEST_SEED_BASE = 1_000_000_000
+WINDOW_STREAM = 1
+"""Window origins come from ``default_rng([seed, WINDOW_STREAM])``: apart from the scene's draws."""
+
+
+@dataclass(frozen=True)
+class Framing:
+    """What a sample's views show: whole ``size`` (H, W) frames, or ``size`` windows of
+    ``full_size`` cameras (the full-resolution pixel scale at the window's cost)."""
+
+    size: tuple[int, int]
+    full_size: tuple[int, int] | None = None
+
+    def __post_init__(self) -> None:
+        full = self.full_size
+        if full is not None and (full[0] < self.size[0] or full[1] < self.size[1]):
+            raise ValueError(f"a {self.size} window does not fit a {full} frame")
+
+    @classmethod
+    def parse(cls, text: str) -> "Framing":
+        """``"192x256"`` (whole frames) or ``"192x256@480x640"`` (windows of larger frames)."""
+        window, _, full = text.strip().partition("@")
+        try:
+            return cls(_size(window), _size(full) if full else None)
+        except ValueError as err:
+            raise ValueError(f"framing {text!r}: expected HxW or HxW@HxW ({err})") from None
+
+    def __str__(self) -> str:
+        text = f"{self.size[0]}x{self.size[1]}"
+        return text + (f"@{self.full_size[0]}x{self.full_size[1]}" if self.full_size else "")
+
+
+def _size(text: str) -> tuple[int, int]:
+    height, width = (int(v) for v in text.split("x"))
+    if height <= 0 or width <= 0:
+        raise ValueError("sizes must be positive")
+    return height, width
+
+
+def window_origin(seed: int, framing: Framing) -> tuple[int, int]:
+    """(y, x) of the window's top-left pixel in the full frame: (0, 0) for whole frames, else
+    uniform over the windows that fit, a function of the seed."""
+    if framing.full_size is None:
+        return 0, 0
+    rng = np.random.default_rng([seed, WINDOW_STREAM])
+    (height, width), (full_height, full_width) = framing.size, framing.full_size
+    return int(rng.integers(full_height - height + 1)), int(rng.integers(full_width - width + 1))
 
 
 def camera_effects(
@@ -60,13 +107,19 @@ def draw_scene(
 
 
 def _draw(
-    rng: np.random.Generator, generator: torch.Generator, views: int, size: tuple[int, int]
+    rng: np.random.Generator,
+    generator: torch.Generator,
+    views: int,
+    size: tuple[int, int],
+    full_size: tuple[int, int] | None = None,
+    origin: tuple[int, int] = (0, 0),
 ) -> tuple[Scene, CameraGroup, int]:
     kind = int(rng.integers(2))
     while True:  # deterministic: a scene with no room for the cameras is redrawn from the same rng
         scene, layout = (room_scene if kind == 0 else clutter_scene)(rng, generator)
         try:
-            return scene, camera_group(rng, scene, layout, views, size), kind
+            cameras = camera_group(rng, scene, layout, views, size, full_size, origin)
+            return scene, cameras, kind
         except PlacementError:
             continue
 
@@ -77,18 +130,22 @@ def render_sample(
     size: tuple[int, int] = (192, 256),
     device: str = "cpu",
     with_camera_effects: bool = True,
+    full_size: tuple[int, int] | None = None,
 ) -> dict[str, torch.Tensor]:
     """One posed multi-view sample (``with_camera_effects=False``: the bare, photo-consistent
-    renders).
+    renders; ``full_size``: each view is the ``size`` window at :func:`window_origin` of a
+    ``full_size`` camera, the same scene and cameras as the whole ``full_size`` sample).
 
     Returns:
         ``images`` [V, 3, H, W] in [0, 1] (source first), ``depths`` [V, H, W] z-depth in metres
-        (0 where nothing was hit), ``intrinsics`` [V, 3, 3], ``world_to_camera`` [V, 4, 4]
-        float64, ``kind`` (0 room, 1 clutter).
+        (0 where nothing was hit), ``intrinsics`` [V, 3, 3] (of the window), ``world_to_camera``
+        [V, 4, 4] float64, ``kind`` (0 room, 1 clutter), ``window`` (y, x, full H, full W).
     """
     rng = np.random.default_rng(seed)
     generator = torch.Generator().manual_seed(seed)
-    scene, cameras, kind = _draw(rng, generator, views, size)
+    framing = Framing(size, full_size)
+    origin = window_origin(seed, framing)
+    scene, cameras, kind = _draw(rng, generator, views, size, full_size, origin)
     scene = scene.to(device)
     images, depths = [], []
     for k, extrinsics in zip(cameras.intrinsics, cameras.world_to_camera, strict=True):
@@ -101,6 +158,7 @@ def render_sample(
         "intrinsics": cameras.intrinsics,
         "world_to_camera": cameras.world_to_camera,
         "kind": torch.tensor(kind),
+        "window": torch.tensor([*origin, *(full_size or size)]),
     }
 
 
@@ -116,7 +174,7 @@ def renderer_fingerprint() -> str:
 
 class SampleCache:
     """Rendered samples kept on disk, exact float32 copies:
-    ``folder/<views>v_<H>x<W>_<renderer_fingerprint()>/<seed>.pt``.
+    ``folder/<views>v_<H>x<W>[_of_<full H>x<full W>]_<renderer_fingerprint()>/<seed>.pt``.
 
     A sample is a pure function of (seed, views, size) for one renderer, so a cached file stands
     for its render. Files are written atomically (a crash mid-write leaves no partial file).
@@ -125,16 +183,16 @@ class SampleCache:
     def __init__(self, folder: str | Path) -> None:
         self.folder = Path(folder)
 
-    def path(self, seed: int, views: int, size: tuple[int, int]) -> Path:
-        group = f"{views}v_{size[0]}x{size[1]}_{renderer_fingerprint()}"
+    def path(self, seed: int, views: int, framing: Framing) -> Path:
+        group = f"{views}v_{framing}_{renderer_fingerprint()}".replace("@", "_of_")
         return self.folder / group / f"{seed}.pt"
 
-    def sample(self, seed: int, views: int, size: tuple[int, int]) -> dict[str, torch.Tensor]:
+    def sample(self, seed: int, views: int, framing: Framing) -> dict[str, torch.Tensor]:
         """The cached render of ``seed``, rendered and stored first if it is not there."""
-        path = self.path(seed, views, size)
+        path = self.path(seed, views, framing)
         if path.exists():
             return torch.load(path, weights_only=True)
-        sample = render_sample(seed, views, size)
+        sample = render_sample(seed, views, framing.size, full_size=framing.full_size)
         path.parent.mkdir(parents=True, exist_ok=True)
         temporary = path.with_name(f"{path.stem}.{os.getpid()}.tmp")
         torch.save(sample, temporary)
@@ -147,6 +205,10 @@ class SyntheticDataset(torch.utils.data.Dataset):
 
     ``scene_pool`` > 0 repeats the first ``scene_pool`` seeds (sample i has seed
     ``base + i % scene_pool``), so that with a ``cache`` each scene is rendered once.
+
+    ``framings``: sample i is shown as ``framings[(i // batch_size) % len(framings)]``, so one
+    training step's batch shares a size and steps cycle through the framings (default: whole
+    ``size`` frames).
     """
 
     def __init__(
@@ -158,6 +220,8 @@ class SyntheticDataset(torch.utils.data.Dataset):
         offset: int = 0,
         scene_pool: int = 0,
         cache: SampleCache | None = None,
+        framings: tuple[Framing, ...] = (),
+        batch_size: int = 1,
     ) -> None:
         if split not in ("train", "test"):
             raise ValueError(f"split must be 'train' or 'test', got {split!r}")
@@ -170,6 +234,16 @@ class SyntheticDataset(torch.utils.data.Dataset):
         self.distinct_seeds = range(base, base + min(length, scene_pool or length))
         """The seeds this dataset draws from, each once."""
         self.views, self.size, self.cache = views, size, cache
+        self.framings, self.batch_size = framings or (Framing(size),), batch_size
+
+    def framing(self, index: int) -> Framing:
+        return self.framings[(index // self.batch_size) % len(self.framings)]
+
+    def distinct_renders(self) -> set[tuple[int, Framing]]:
+        """The (seed, framing) pairs this dataset shows, each once."""
+        if len(self.framings) == 1:
+            return {(seed, self.framings[0]) for seed in self.distinct_seeds}
+        return {(self.seed(i), self.framing(i)) for i in range(self.length)}
 
     def __len__(self) -> int:
         return self.length
@@ -180,17 +254,17 @@ class SyntheticDataset(torch.utils.data.Dataset):
         return self.distinct_seeds[index % len(self.distinct_seeds)]
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        seed = self.seed(index)
+        seed, framing = self.seed(index), self.framing(index)
         if self.cache is None:
-            return render_sample(seed, self.views, self.size)
-        return self.cache.sample(seed, self.views, self.size)
+            return render_sample(seed, self.views, framing.size, full_size=framing.full_size)
+        return self.cache.sample(seed, self.views, framing)
 
 
-def _render_into_cache(job: tuple[SampleCache, int, tuple[int, int], int]) -> None:
-    """One pool worker's job: (cache, views, size, seed)."""
-    cache, views, size, seed = job
+def _render_into_cache(job: tuple[SampleCache, int, Framing, int]) -> None:
+    """One pool worker's job: (cache, views, framing, seed)."""
+    cache, views, framing, seed = job
     torch.set_num_threads(1)
-    cache.sample(seed, views, size)
+    cache.sample(seed, views, framing)
 
 
 def fill_cache(datasets: list[SyntheticDataset], workers: int) -> int:
@@ -200,9 +274,11 @@ def fill_cache(datasets: list[SyntheticDataset], workers: int) -> int:
     for dataset in datasets:
         if dataset.cache is None:
             raise ValueError("fill_cache needs datasets with a cache")
-        for seed in dataset.distinct_seeds:
-            if not dataset.cache.path(seed, dataset.views, dataset.size).exists():
-                jobs.append((dataset.cache, dataset.views, dataset.size, seed))
+        for seed, framing in sorted(
+            dataset.distinct_renders(), key=lambda job: (job[0], str(job[1]))
+        ):
+            if not dataset.cache.path(seed, dataset.views, framing).exists():
+                jobs.append((dataset.cache, dataset.views, framing, seed))
     if not jobs:  # nothing to render: start no processes
         return 0
     with multiprocessing.get_context("spawn").Pool(max(workers, 1)) as pool:

@@ -1,7 +1,7 @@
 """The samples a run trains and validates on, and the rendering of its scene pool."""
 
 from model_export.data.synthetic import SampleCache, SyntheticDataset, fill_cache
-from model_export.training.settings import TrainConfig
+from model_export.training.settings import TrainConfig, training_framings
 
 VALIDATION_SEED_BASE = 900_000_000
 """Validation seeds: disjoint from training (steps never reach them) and from the test split."""
@@ -21,6 +21,8 @@ def training_dataset(config: TrainConfig) -> SyntheticDataset:
         offset=config.seed * 10_000_000,
         scene_pool=config.scene_pool,
         cache=_cache(config),
+        framings=training_framings(config),
+        batch_size=config.batch_size,
     )
 
 

@@ -5,6 +5,8 @@ import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+from model_export.data.synthetic import Framing
+
 LR_SCHEDULES = ("constant", "cosine")
 
 
@@ -44,12 +46,24 @@ class TrainConfig:
     """0: every sample a new scene; P > 0: training repeats the first P seeds (see sample_cache)."""
     sample_cache: str = ""
     """Folder of rendered samples (``SampleCache``); "" renders every sample anew."""
+    framings: str = ""
+    """Comma-separated framings the steps cycle through: ``HxW`` whole frames or ``HxW@HxW``
+    windows of larger frames (``model_export.data.synthetic.Framing``); "" = whole
+    ``height`` x ``width`` frames."""
 
     def __post_init__(self) -> None:
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if self.pose_noise_degrees < 0 or self.pose_noise_metres < 0:
             raise ValueError("pose noise must be >= 0")
+        for framing in training_framings(self):  # refuses a malformed list
+            if framing.size[0] % 32 or framing.size[1] % 32:
+                raise ValueError(f"framing {framing}: the network takes multiples of 32")
+
+
+def training_framings(config: "TrainConfig") -> tuple[Framing, ...]:
+    """The framings of ``config.framings`` (empty: the datasets' default whole frames)."""
+    return tuple(Framing.parse(item) for item in config.framings.split(",") if item.strip())
 
 
 def learning_rate_at(config: TrainConfig, step: int) -> float:
