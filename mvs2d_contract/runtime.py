@@ -107,9 +107,9 @@ def unavailable_reason(path: ExecutionPath, metadata: ModelMetadata) -> str | No
         return f"the model file is {held}; precision {path.precision} needs the other kind"
     if path.provider == "openvino" and openvino_device() is None:
         return _openvino()[1]
-    if path.precision == "bf16" and (path.provider != "openvino" or not openvino_has_bf16()):
-        if path.provider != "openvino":
-            return "bf16 runs on the openvino provider only"
+    if path.precision == "bf16" and path.provider != "openvino":
+        return "bf16 runs on the openvino provider only"
+    if path.precision == "bf16" and not openvino_has_bf16():
         return "this CPU has no native bf16 (neither AMX nor AVX512-BF16, as OpenVINO reports)"
     return None
 
