@@ -280,7 +280,7 @@ def _method_rows(
             for kind in SCENE_KINDS:
                 of_kind = [(s, m) for s, m in scored if s.kind == kind]
                 if of_kind:
-                    groups[f"synthetic test, {kind}s ({len(of_kind)})"] = of_kind
+                    groups[f"synthetic test, {kind} scenes ({len(of_kind)})"] = of_kind
         for label, group in groups.items():
             rows.append((method.name, label + suffix, mean_metrics([m for _, m in group])))
     for folder in args.scannet:
