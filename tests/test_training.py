@@ -183,3 +183,12 @@ def test_pose_augmentation_keeps_the_source_and_is_seeded() -> None:
     assert torch.equal(noisy[:, 0], poses[:, 0]) and not torch.equal(noisy[:, 1:], poses[:, 1:])
     assert torch.equal(noisy, pose_augment(poses, 1.0, 0.02, seed=7))
     assert pose_augment(poses, 0.0, 0.0, seed=7) is poses
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "configs").glob("*.toml")))
+def test_shipped_configs_load(path: Path) -> None:
+    """Every committed run configuration parses (settings known, framings well formed)."""
+    config = load_train_config(path, {})
+    assert config.steps > 0 and Path(config.out_dir).parts[0] == "runs"
+    if config.init_checkpoint:
+        assert (Path(__file__).parents[1] / config.init_checkpoint).is_file()
