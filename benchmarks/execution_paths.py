@@ -36,7 +36,7 @@ from model_export.evaluation import (  # noqa: E402
     synthetic_test_split,
 )
 from model_export.export import random_inputs  # noqa: E402
-from model_export.validation import HIGH_RESOLUTION, validation_data  # noqa: E402
+from model_export.validation import HIGH_RESOLUTION, cpu_model, validation_data  # noqa: E402
 from mvs2d_contract.runtime import (  # noqa: E402
     ExecutionPath,
     openvino_device,
@@ -56,13 +56,12 @@ INT8_PATHS = ("cpu/int8", "openvino/int8")
 
 def cpu_line() -> str:
     text = Path("/proc/cpuinfo").read_text()
-    model = next(
-        line.split(":", 1)[1].strip() for line in text.splitlines() if "model name" in line
-    )
     flags = [f for f in ("amx_bf16", "avx512_bf16") if f" {f}" in text] or ["neither"]
     device = openvino_device()
     capabilities = device.ep_metadata.get("OPTIMIZATION_CAPABILITIES", "-") if device else "-"
-    return f"CPU: {model}; bf16 flags: {', '.join(flags)}; OpenVINO capabilities: {capabilities}"
+    return (
+        f"CPU: {cpu_model()}; bf16 flags: {', '.join(flags)}; OpenVINO capabilities: {capabilities}"
+    )
 
 
 def request(refs: int) -> DepthQuery:

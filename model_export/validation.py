@@ -129,13 +129,14 @@ def validate_precisions(
         records[str(path)] = {
             **worst,
             "data": per_data,
-            "cpu": _cpu_model(),
+            "cpu": cpu_model(),
             "date": datetime.date.today().isoformat(),
         }
     return records, skipped
 
 
-def _cpu_model() -> str:
+def cpu_model() -> str:
+    """This machine's CPU model name (Linux ``/proc/cpuinfo``, else what ``platform`` says)."""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("model name"):
