@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_client_alone(tmp_path: Path, exported_models) -> None:
     model = exported_models("scannet")
-    engine = DepthEngine(model, EngineOptions(intra_op_threads=2))
+    engine = DepthEngine(model, EngineOptions(intra_op_threads=2, provider="cpu", precision="fp32"))
     expected = engine.estimate(example_query(working_resolution=(96, 128)))
     np.savez(tmp_path / "expected.npz", depth=expected.depth, confidence=expected.confidence)
 

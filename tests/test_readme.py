@@ -57,8 +57,9 @@ def test_the_readme_quick_start_runs_as_written(tmp_path: Path) -> None:
             printed += done.stdout
     for view in ("depth.png", "view1.png"):
         assert f"wrote {view} (640x480, model scannet-" in printed
-    assert printed.count("4 frames written, 0 already done, 0 failed") == 2
-    assert printed.count("depth metrics over 4 frames") == 2
+    assert printed.count("4 frames written, 0 already done, 0 failed") == 3
+    assert printed.count("depth metrics over 4 frames") == 3
+    assert "1 unit = 0.0411324 m (auto: the median depth of 2153 sparse observations" in printed
     depth = cv2.imread(str(work / "depth.png"), cv2.IMREAD_UNCHANGED)
     truth = cv2.imread(str(EXAMPLE / "depth" / "000000.png"), cv2.IMREAD_UNCHANGED)
     assert depth.dtype == np.uint16 and depth.shape == truth.shape == (480, 640)

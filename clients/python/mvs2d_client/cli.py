@@ -13,11 +13,24 @@ from tqdm import tqdm
 
 from mvs2d_client import data
 from mvs2d_client.client import Client
+from mvs2d_client.colmap import depths_in_view, read_colmap_text
 from mvs2d_client.errors import MVS2DError
 from mvs2d_client.metrics import NAMES, depth_metrics
+from mvs2d_client.scale import UnitScale, auto_unit_scale, given_unit_scale, parse_unit_scale
+from mvs2d_client.scene import (
+    AXES,
+    POSE_CONVENTIONS,
+    Scene,
+    choose_references,
+    no_reference_reason,
+    opencv_world_to_camera,
+    read_scannet_folder,
+)
 
-POSE_CONVENTIONS = ("world_to_camera", "camera_to_world")
-AXES = ("opencv", "opengl")
+UNIT_SCALE_HELP = (
+    "metres per pose unit, or 'auto': estimated from COLMAP's sparse points, assuming an indoor "
+    "scene (see 'From COLMAP' in the README)"
+)
 LOCAL_SERVER = "http://127.0.0.1:8000"
 DEFAULT_SERVER = os.environ.get("MVS2D_SERVER", LOCAL_SERVER)
 """Where the service is unless --server says: ``$MVS2D_SERVER``, else the local default."""
@@ -37,9 +50,21 @@ def _load_matrices(paths: list[Path], size: int) -> np.ndarray:
     return np.concatenate(blocks)
 
 
+class UsageError(ValueError):
+    """Options that do not fit the input: exit 2 with the message."""
+
+
 def _write_outputs(
-    out: Path, stem: str, result, intrinsics: np.ndarray, image: Path | None, min_confidence: float
+    out: Path,
+    stem: str,
+    result,
+    intrinsics: np.ndarray,
+    image: Path | None,
+    min_confidence: float,
+    metres_per_unit: float,
 ):
+    """A frame's files: ``.npy`` and ``.ply`` in the poses' unit, the depth PNG in metric
+    millimetres, written last (it marks the frame done)."""
     data.write_npy(out / f"{stem}_confidence.npy", result.confidence)
     data.write_preview_png(out / f"{stem}_preview.png", result.depth)
     colours = None
@@ -52,14 +77,43 @@ def _write_outputs(
         out / f"{stem}.ply", result.depth, intrinsics, colours, result.confidence, min_confidence
     )
     data.write_npy(out / f"{stem}_depth.npy", result.depth)
-    data.write_depth_png(
-        out / f"{stem}_depth.png", result.depth
-    )  # written last: marks the frame done
+    data.write_depth_png(out / f"{stem}_depth.png", result.depth * metres_per_unit)
+
+
+def _units_line(unit_scale: UnitScale) -> str:
+    return (
+        f"units: .npy and .ply in the poses' unit, {unit_scale}; "
+        "*.png depth in millimetres of metric depth"
+    )
+
+
+def _depth_unit_scale(
+    args: argparse.Namespace, intrinsics: np.ndarray, poses: np.ndarray
+) -> UnitScale:
+    """``depth``'s --unit-scale: a number (default 1), or ``auto`` from --points3d."""
+    if args.unit_scale != "auto":
+        if args.points3d is not None:
+            raise UsageError("--points3d is read only with --unit-scale auto")
+        value = 1.0 if args.unit_scale is None else args.unit_scale
+        return given_unit_scale(value, "metric poses" if value == 1 else "given")
+    if args.points3d is None:
+        raise UsageError("--unit-scale auto needs --points3d (the COLMAP model's points3D.txt)")
+    if importlib.util.find_spec("PIL") is None:
+        raise UsageError(
+            "--unit-scale auto reads the source image's size with Pillow: "
+            "pip install 'mvs2d-client[images]'"
+        )
+    world_to_camera = opencv_world_to_camera(poses[0], args.pose_convention, args.axes)
+    depths = depths_in_view(
+        args.points3d, world_to_camera, intrinsics[0], data.image_size(args.source)
+    )
+    return auto_unit_scale(depths, f"{args.points3d} (points seen by the source)")
 
 
 def depth_command(args: argparse.Namespace) -> int:
     intrinsics = _load_matrices([args.intrinsics], 3)
     poses = _load_matrices(args.poses, 4)
+    unit_scale = _depth_unit_scale(args, intrinsics, poses)
     with Client(args.server, timeout=args.timeout, retries=args.retries) as client:
         result = client.depth(
             args.source,
@@ -68,44 +122,66 @@ def depth_command(args: argparse.Namespace) -> int:
             poses,
             args.pose_convention,
             args.axes,
-            args.unit_scale,
+            unit_scale.metres_per_unit,
         )
     if args.out.suffix == ".npy":
         data.write_npy(args.out, result.depth)
     else:
-        invalid = data.write_depth_png(args.out, result.depth * args.unit_scale)
+        invalid = data.write_depth_png(args.out, result.depth * unit_scale.metres_per_unit)
         if invalid:
             print(f"{invalid} pixels had no valid depth (0 in the PNG)", file=sys.stderr)
     print(
         f"wrote {args.out} ({result.depth.shape[1]}x{result.depth.shape[0]}, model {result.model_id})"
     )
+    print(_units_line(unit_scale))
     return 0
+
+
+def _read_scene(args: argparse.Namespace) -> Scene:
+    """The scan's frames: a COLMAP text model where FOLDER has ``cameras.txt``, else a
+    ScanNet-style folder; refuses options that do not apply to it."""
+    folder = Path(args.folder)
+    depths = args.depths or folder / "depth"
+    if args.depths is not None and not args.depths.is_dir():
+        raise UsageError(f"--depths {args.depths}: no such folder")
+    if (folder / "cameras.txt").is_file():
+        if args.pose_convention not in (None, "world_to_camera"):
+            raise UsageError(
+                f"COLMAP poses are world_to_camera: --pose-convention {args.pose_convention} "
+                "does not apply to a COLMAP model"
+            )
+        if args.unit_scale is None:
+            raise UsageError(
+                "COLMAP models are up to scale: give --unit-scale METRES_PER_UNIT, or "
+                "--unit-scale auto to estimate it from points3D.txt"
+            )
+        return read_colmap_text(folder, args.images or folder / "images", args.unit_scale, depths)
+    if args.images is not None:
+        raise UsageError(f"--images applies to COLMAP models only ({folder} has no cameras.txt)")
+    if args.pose_convention is None:
+        raise UsageError("give --pose-convention for a ScanNet-style folder")
+    if args.unit_scale == "auto":
+        raise UsageError(
+            "--unit-scale auto needs a COLMAP model's sparse points (points3D.txt); "
+            "a ScanNet-style folder takes metres per pose unit (default 1)"
+        )
+    unit_scale = 1.0 if args.unit_scale is None else args.unit_scale
+    return read_scannet_folder(folder, args.pose_convention, unit_scale, depths)
 
 
 def scan_command(args: argparse.Namespace) -> int:
     if args.eval and importlib.util.find_spec("PIL") is None:
-        print(
-            "mvs2d-client scan: --eval reads depth PNGs with Pillow: "
-            "pip install 'mvs2d-client[images]'",
-            file=sys.stderr,
+        raise UsageError("--eval reads depth PNGs with Pillow: pip install 'mvs2d-client[images]'")
+    scene = _read_scene(args)
+    frames, convention = scene.frames, scene.pose_convention
+    metres_per_unit = scene.metres_per_unit()
+    if args.eval and not any(frame.depth is not None for frame in frames):
+        raise UsageError(
+            f"--eval: no ground-truth depth maps <frame>.png in {args.depths or Path(args.folder) / 'depth'}"
         )
-        return 2
-    folder = Path(args.folder)
-    if (folder / "cameras.txt").is_file():
-        frames = data.read_colmap_text(folder, args.images or folder / "images")
-        convention = "world_to_camera"
-    else:
-        frames = data.read_scannet_folder(folder)
-        convention = args.pose_convention
-        if convention is None:
-            print(
-                "mvs2d-client scan: give --pose-convention for a ScanNet-style folder",
-                file=sys.stderr,
-            )
-            return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    poses = np.stack([f.pose for f in frames])
+    poses = scene.poses
     todo, skipped, failed, metrics = [], 0, [], []
     for index, frame in enumerate(frames):
         if (out / f"{frame.name}_depth.png").is_file():
@@ -117,9 +193,12 @@ def scan_command(args: argparse.Namespace) -> int:
 
     def run(index: int):
         frame = frames[index]
-        chosen = data.choose_references(poses, index, convention, count=args.references)
+        chosen = choose_references(
+            poses, index, convention, count=args.references, metres_per_unit=metres_per_unit
+        )
         if not chosen:
-            raise MVS2DError(f"{frame.name}: no frame within the baseline and angle windows")
+            reason = no_reference_reason(poses, index, convention, metres_per_unit)
+            raise MVS2DError(f"{frame.name}: {reason}")
         views = [index, *chosen]
         result = client.depth(
             frame.image,
@@ -127,8 +206,17 @@ def scan_command(args: argparse.Namespace) -> int:
             np.stack([frames[i].intrinsics for i in views]),
             poses[views],
             convention,
+            unit_scale=metres_per_unit,
         )
-        _write_outputs(out, frame.name, result, frame.intrinsics, frame.image, args.min_confidence)
+        _write_outputs(
+            out,
+            frame.name,
+            result,
+            frame.intrinsics,
+            frame.image,
+            args.min_confidence,
+            metres_per_unit,
+        )
         return frame, result
 
     with (
@@ -143,7 +231,7 @@ def scan_command(args: argparse.Namespace) -> int:
                 if args.eval and frame.depth is not None:
                     metrics.append(
                         depth_metrics(
-                            result.depth,
+                            result.depth * metres_per_unit,
                             data.read_depth_png_mm(frame.depth),
                             args.min_depth,
                             args.max_depth,
@@ -158,16 +246,24 @@ def scan_command(args: argparse.Namespace) -> int:
     print(
         f"{len(todo) - len(failed)} frames written, {skipped} already done, {len(failed)} failed in {elapsed:.1f} s"
     )
+    print(_units_line(scene.unit_scale))
     for line in failed:
         print(f"  failed {line}")
     if args.eval:
         if metrics:
-            print(f"depth metrics over {len(metrics)} frames (mean per frame):")
+            print(f"depth metrics over {len(metrics)} frames (mean per frame, metres):")
             for name in NAMES:
                 print(f"  {name:>13} {np.nanmean([m[name] for m in metrics]):.4f}")
         else:
             print("--eval: no new frame with ground-truth depth")
     return 1 if failed else 0
+
+
+def _unit_scale_option(text: str) -> float | str:
+    try:
+        return parse_unit_scale(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
 
 
 def _connection_options(with_defaults: bool) -> argparse.ArgumentParser:
@@ -218,8 +314,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     one.add_argument("--pose-convention", required=True, choices=POSE_CONVENTIONS)
     one.add_argument("--axes", default="opencv", choices=AXES)
-    one.add_argument("--unit-scale", type=float, default=1.0, help="metres per pose unit")
-    one.add_argument("--out", type=Path, required=True, help=".png (16-bit mm) or .npy (float32)")
+    one.add_argument(
+        "--unit-scale", type=_unit_scale_option, help=UNIT_SCALE_HELP + " (default 1: metric)"
+    )
+    one.add_argument(
+        "--points3d",
+        type=Path,
+        help="COLMAP points3D.txt, for --unit-scale auto (in the poses' frame)",
+    )
+    one.add_argument(
+        "--out",
+        type=Path,
+        required=True,
+        help=".png (16-bit millimetres of metric depth) or .npy (float32, the poses' unit)",
+    )
     one.set_defaults(run=depth_command)
 
     scan = commands.add_parser(
@@ -235,7 +343,17 @@ def build_parser() -> argparse.ArgumentParser:
         help="of the ScanNet-style pose files (COLMAP is world_to_camera)",
     )
     scan.add_argument(
+        "--unit-scale",
+        type=_unit_scale_option,
+        help=UNIT_SCALE_HELP + " (required for COLMAP; default 1 for a ScanNet-style folder)",
+    )
+    scan.add_argument(
         "--images", type=Path, help="image folder of a COLMAP model (default FOLDER/images)"
+    )
+    scan.add_argument(
+        "--depths",
+        type=Path,
+        help="ground-truth depth maps <frame>.png, 16-bit metric mm, for --eval (default FOLDER/depth)",
     )
     scan.add_argument("--references", type=int, default=2, help="references per frame")
     scan.add_argument("--concurrency", type=int, default=2)
@@ -255,6 +373,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.run(args)
+    except UsageError as err:
+        print(f"mvs2d-client {args.command}: {err}", file=sys.stderr)
+        return 2
     except (MVS2DError, OSError, ValueError) as err:
         print(f"mvs2d-client: {err}", file=sys.stderr)
         return 1

@@ -1,135 +1,12 @@
-"""Sequences on disk (ScanNet-style folders, COLMAP text models), reference choice, and writers.
-
-Poses are returned as given (the caller names the convention: exports differ); COLMAP models are
-world-to-camera by definition. Intrinsics follow the service's convention: origin at the centre
-of the top-left pixel (COLMAP's origin is that pixel's corner, so its principal point moves by
--0.5).
-"""
+"""Files the command line reads and writes: depth PNGs (16-bit millimetres), ``.npy``, previews
+and point clouds (PLY)."""
 
 import os
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from mvs2d_client.png import encode_png
-
-
-@dataclass
-class Frame:
-    """One view: ``image`` path, ``intrinsics`` [3, 3], ``pose`` [4, 4], optional GT ``depth`` path."""
-
-    name: str
-    image: Path
-    intrinsics: np.ndarray
-    pose: np.ndarray
-    depth: Path | None = None
-
-
-def read_scannet_folder(folder: str | Path) -> list[Frame]:
-    """``rgb/*.jpg``, ``pose/*.txt`` (4x4), ``intrinsics.txt`` (3x3 or 4x4), optional ``depth/*.png``."""
-    root = Path(folder)
-    k = np.loadtxt(root / "intrinsics.txt")[:3, :3]
-    frames = []
-    for image in sorted((root / "rgb").glob("*.jpg")):
-        pose_file = root / "pose" / f"{image.stem}.txt"
-        if not pose_file.is_file():
-            raise FileNotFoundError(f"{image.name} has no pose file {pose_file}")
-        pose = np.loadtxt(pose_file)
-        if pose.shape != (4, 4):
-            raise ValueError(f"{pose_file}: expected a 4x4 matrix, got shape {pose.shape}")
-        depth = root / "depth" / f"{image.stem}.png"
-        frames.append(Frame(image.stem, image, k, pose, depth if depth.is_file() else None))
-    if not frames:
-        raise FileNotFoundError(f"no rgb/*.jpg in {root}")
-    return frames
-
-
-def _quaternion_to_rotation(w: float, x: float, y: float, z: float) -> np.ndarray:
-    n = np.sqrt(w * w + x * x + y * y + z * z)
-    w, x, y, z = w / n, x / n, y / n, z / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
-def read_colmap_text(model_folder: str | Path, image_folder: str | Path) -> list[Frame]:
-    """``cameras.txt`` + ``images.txt`` of a COLMAP text model; poses are world-to-camera.
-
-    Camera models PINHOLE, SIMPLE_PINHOLE and OPENCV (refused unless its distortion is zero).
-    """
-    root = Path(model_folder)
-    cameras = {}
-    for line in _data_lines(root / "cameras.txt"):
-        parts = line.split()
-        camera_id, model, params = parts[0], parts[1], [float(v) for v in parts[4:]]
-        if model == "PINHOLE":
-            fx, fy, cx, cy = params
-        elif model == "SIMPLE_PINHOLE":
-            (fx, cx, cy), fy = params, params[0]
-        elif model == "OPENCV":
-            fx, fy, cx, cy, *distortion = params
-            if any(abs(d) > 0 for d in distortion):
-                raise ValueError(
-                    f"camera {camera_id}: OPENCV distortion {distortion} is not zero; undistort first"
-                )
-        else:
-            raise ValueError(
-                f"camera {camera_id}: model {model} is not supported (PINHOLE, SIMPLE_PINHOLE, OPENCV)"
-            )
-        cameras[camera_id] = np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1.0]])
-    lines = _data_lines(root / "images.txt")
-    frames = []
-    for line in lines[::2]:  # every image line is followed by its 2-D points line
-        parts = line.split()
-        qw, qx, qy, qz, tx, ty, tz = (float(v) for v in parts[1:8])
-        pose = np.eye(4)
-        pose[:3, :3] = _quaternion_to_rotation(qw, qx, qy, qz)
-        pose[:3, 3] = (tx, ty, tz)
-        name = parts[9]
-        frames.append(Frame(Path(name).stem, Path(image_folder) / name, cameras[parts[8]], pose))
-    return frames
-
-
-def _data_lines(path: Path) -> list[str]:
-    """Lines of a COLMAP text file without comments; an image's empty points line is kept."""
-    lines = path.read_text().splitlines()
-    return [line for line in lines if not line.startswith("#")]
-
-
-def camera_centres(poses: np.ndarray, pose_convention: str) -> tuple[np.ndarray, np.ndarray]:
-    """World positions [V, 3] and camera-to-world rotations [V, 3, 3] of poses [V, 4, 4]."""
-    c2w = np.linalg.inv(poses) if pose_convention == "world_to_camera" else np.asarray(poses)
-    return c2w[:, :3, 3], c2w[:, :3, :3]
-
-
-def choose_references(
-    poses: np.ndarray,
-    index: int,
-    pose_convention: str,
-    count: int = 2,
-    baseline: tuple[float, float] = (0.05, 0.6),
-    max_angle_deg: float = 20.0,
-    target_baseline: float = 0.2,
-) -> list[int]:
-    """Indices of up to ``count`` frames whose baseline to frame ``index`` lies in ``baseline``
-    (pose units) and whose rotation differs by at most ``max_angle_deg``, those nearest
-    ``target_baseline`` first (the kind of spacing MVS2D's ScanNet triples have)."""
-    centres, rotations = camera_centres(np.asarray(poses, dtype=float), pose_convention)
-    distance = np.linalg.norm(centres - centres[index], axis=1)
-    relative = np.einsum("ij,vjk->vik", rotations[index].T, rotations)
-    angle = np.degrees(np.arccos(np.clip((np.trace(relative, axis1=1, axis2=2) - 1) / 2, -1, 1)))
-    ok = (distance >= baseline[0]) & (distance <= baseline[1]) & (angle <= max_angle_deg)
-    ok[index] = False
-    candidates = np.flatnonzero(ok)
-    return [
-        int(i)
-        for i in candidates[np.argsort(np.abs(distance[candidates] - target_baseline))][:count]
-    ]
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -219,3 +96,11 @@ def read_rgb(path: str | Path) -> np.ndarray:
 
     with Image.open(path) as image:
         return np.asarray(image.convert("RGB"))
+
+
+def image_size(path: str | Path) -> tuple[int, int]:
+    """(height, width) of an image file in pixels (needs Pillow; reads the header only)."""
+    from PIL import Image
+
+    with Image.open(path) as image:
+        return image.height, image.width

@@ -74,7 +74,8 @@ class Server:
 
 @pytest.fixture(scope="session")
 def server():
-    s = Server(queue_size=1, max_batch=1).wait_ready()
+    # one exact arithmetic path (cpu/fp32): the tests compare depths across requests
+    s = Server(queue_size=1, max_batch=1, provider="cpu", precision="fp32").wait_ready()
     yield s
     s.stop()
 

@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mvs2d_client import data
+from mvs2d_client import colmap, data, scene
 
 
 def rotation(axis, angle_deg: float) -> np.ndarray:
@@ -26,35 +26,43 @@ def quaternion(r: np.ndarray) -> tuple[float, float, float, float]:
 
 
 def test_colmap_text_model_round_trip(tmp_path: Path) -> None:
-    poses = []
+    poses = {}
     lines = ["# Image list with two lines of data per image:"]
+    names = ["b frame 1.jpg", "a frame 0.jpg"]  # names with spaces, listed out of order
     for i, (axis, angle, t) in enumerate(
         [((0, 1, 0), 10, (0.1, 0, 2)), ((1, 1, 0), -25, (-0.3, 0.2, 1.5))]
     ):
         pose = np.eye(4)
         pose[:3, :3], pose[:3, 3] = rotation(axis, angle), t
-        poses.append(pose)
+        poses[Path(names[i]).stem] = pose
         q = quaternion(pose[:3, :3])
         lines += [
-            f"{i + 1} {q[0]} {q[1]} {q[2]} {q[3]} {t[0]} {t[1]} {t[2]} {i + 1} frame{i}.jpg",
+            f"{i + 1} {q[0]} {q[1]} {q[2]} {q[3]} {t[0]} {t[1]} {t[2]} {i + 1} {names[i]}",
             "",
         ]
     (tmp_path / "images.txt").write_text("\n".join(lines) + "\n")
     (tmp_path / "cameras.txt").write_text(
         "# Camera list\n1 PINHOLE 640 480 500 510 320.5 240.5\n2 OPENCV 640 480 500 500 320 240 0 0 0 0\n"
     )
-    frames = data.read_colmap_text(tmp_path, tmp_path / "images")
-    assert [f.name for f in frames] == ["frame0", "frame1"]
-    for frame, pose in zip(frames, poses, strict=True):
-        np.testing.assert_allclose(frame.pose, pose, atol=1e-12)
+    model = colmap.read_colmap_text(tmp_path, tmp_path / "images")
+    assert [f.name for f in model.frames] == ["a frame 0", "b frame 1"]  # sorted by image name
+    assert model.frames[0].image == tmp_path / "images" / "a frame 0.jpg"
+    assert model.pose_convention == "world_to_camera" and model.unit_scale is None
+    with pytest.raises(ValueError, match="up to scale"):
+        model.metres_per_unit()
+    for frame in model.frames:
+        np.testing.assert_allclose(frame.pose, poses[frame.name], atol=1e-12)
     # COLMAP's pixel origin is the corner of the top-left pixel: the principal point moves by -0.5
-    np.testing.assert_allclose(frames[0].intrinsics, [[500, 0, 320], [0, 510, 240], [0, 0, 1]])
+    np.testing.assert_allclose(
+        model.frames[1].intrinsics, [[500, 0, 320], [0, 510, 240], [0, 0, 1]]
+    )
+    assert colmap.read_colmap_text(tmp_path, tmp_path, unit_scale=0.05).metres_per_unit() == 0.05
     (tmp_path / "cameras.txt").write_text("1 OPENCV 640 480 500 500 320 240 0.1 0 0 0\n")
     with pytest.raises(ValueError, match="distortion .* is not zero"):
-        data.read_colmap_text(tmp_path, tmp_path)
+        colmap.read_colmap_text(tmp_path, tmp_path)
     (tmp_path / "cameras.txt").write_text("1 FISHEYE 640 480 500 320 240 0.1\n")
     with pytest.raises(ValueError, match="FISHEYE is not supported"):
-        data.read_colmap_text(tmp_path, tmp_path)
+        colmap.read_colmap_text(tmp_path, tmp_path)
 
 
 def test_references_are_chosen_by_baseline_and_angle() -> None:
@@ -64,12 +72,45 @@ def test_references_are_chosen_by_baseline_and_angle() -> None:
     poses[3, 0, 3] = 0.45
     poses[4, 0, 3] = 0.2
     poses[4, :3, :3] = rotation((0, 1, 0), 40)  # too rotated
-    assert data.choose_references(poses, 0, "world_to_camera", count=2) == [2, 3]
-    assert data.choose_references(poses, 0, "world_to_camera", count=5, max_angle_deg=60) == [
+    assert scene.choose_references(poses, 0, "world_to_camera", count=2) == [2, 3]
+    assert scene.choose_references(poses, 0, "world_to_camera", count=5, max_angle_deg=60) == [
         2,
         4,
         3,
     ]
+
+
+@pytest.mark.parametrize("convention", scene.POSE_CONVENTIONS)
+def test_references_are_the_same_at_every_unit(convention: str) -> None:
+    """A trajectory in metres and the same one in units of 1/u m give the same neighbours once
+    the scale is given; without it, the windows (metres) see other baselines."""
+    rng = np.random.default_rng(3)
+    camera_to_world = np.repeat(np.eye(4)[None], 12, 0)
+    for i, pose in enumerate(camera_to_world):
+        pose[:3, :3] = rotation(rng.normal(size=3), rng.uniform(0, 25))
+        pose[:3, 3] = [0.12 * i, 0.02 * np.sin(i), 1.5 + 0.05 * np.cos(i)]
+    metric = np.linalg.inv(camera_to_world) if convention == "world_to_camera" else camera_to_world
+    expected = [scene.choose_references(metric, i, convention, count=3) for i in range(12)]
+    assert any(expected) and any(len(e) < 3 for e in expected)  # the windows matter here
+    for units_per_metre in (0.01, 0.0452**-1, 100.0):
+        scaled = camera_to_world.copy()
+        scaled[:, :3, 3] *= units_per_metre
+        poses = np.linalg.inv(scaled) if convention == "world_to_camera" else scaled
+        chosen = [
+            scene.choose_references(poses, i, convention, 3, metres_per_unit=1 / units_per_metre)
+            for i in range(12)
+        ]
+        assert chosen == expected, units_per_metre
+        unscaled = [scene.choose_references(poses, i, convention, 3) for i in range(12)]
+        assert unscaled != expected, units_per_metre
+
+
+def test_no_reference_names_the_nearest_frame_and_the_scale() -> None:
+    poses = np.repeat(np.eye(4)[None], 3, 0)
+    poses[1, 0, 3], poses[2, 0, 3] = 0.5, 1.0  # 0.5 units = 0.0226 m at 0.0452 m per unit
+    assert scene.choose_references(poses, 0, "world_to_camera", metres_per_unit=0.0452) == []
+    reason = scene.no_reference_reason(poses, 0, "world_to_camera", 0.0452)
+    assert "nearest is 0.0226 m away" in reason and "give --unit-scale" in reason
 
 
 def test_writers(tmp_path: Path) -> None:

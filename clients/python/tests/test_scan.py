@@ -1,36 +1,18 @@
 """``mvs2d-client scan`` over a generated ScanNet-style folder: outputs, resume, --eval."""
 
 import re
-import shutil
 from pathlib import Path
 
 import numpy as np
-from conftest import EXAMPLE
+from folders import make_scannet_folder
 from PIL import Image
 
 from mvs2d_client.cli import main
 from mvs2d_client.metrics import depth_metrics
 
 
-def make_folder(root: Path) -> Path:
-    """Three frames of the sample scene at 160x120 (camera-to-world poses), GT depth for all."""
-    for sub in ("rgb", "pose", "depth"):
-        (root / sub).mkdir(parents=True)
-    for i in (0, 1, 2):
-        with Image.open(EXAMPLE / "rgb" / f"{i:06d}.jpg") as image:
-            image.resize((160, 120), Image.Resampling.BOX).save(
-                root / "rgb" / f"{i:06d}.jpg", quality=95
-            )
-        shutil.copy(EXAMPLE / "pose" / f"{i:06d}.txt", root / "pose" / f"{i:06d}.txt")
-        with Image.open(EXAMPLE / "depth" / f"{i:06d}.png") as depth:
-            depth.resize((160, 120), Image.Resampling.NEAREST).save(root / "depth" / f"{i:06d}.png")
-    k = np.loadtxt(EXAMPLE / "intrinsics.txt") * [[0.25], [0.25], [1]]
-    np.savetxt(root / "intrinsics.txt", k)
-    return root
-
-
 def test_scan_writes_resumes_and_evaluates(server, tmp_path: Path, capsys) -> None:
-    folder = make_folder(tmp_path / "scene")
+    folder = make_scannet_folder(tmp_path / "scene")
     out = tmp_path / "out"
     args = [
         "--server",
@@ -66,7 +48,7 @@ def test_scan_writes_resumes_and_evaluates(server, tmp_path: Path, capsys) -> No
 
 
 def test_scan_needs_the_pose_convention(tmp_path: Path, capsys) -> None:
-    folder = make_folder(tmp_path / "scene")
+    folder = make_scannet_folder(tmp_path / "scene")
     assert main(["scan", str(folder), "--out", str(tmp_path / "o")]) == 2
     assert "give --pose-convention" in capsys.readouterr().err
 
