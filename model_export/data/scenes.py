@@ -220,7 +220,7 @@ def _center_depth(scene: Scene, extrinsics: np.ndarray) -> float:
     return t if np.isfinite(t) else 3.0
 
 
-def _free(position: np.ndarray, layout: list) -> bool:
+def is_free(position: np.ndarray, layout: list) -> bool:
     """Whether a camera position is inside the room and clear of the furniture."""
     if not layout:
         return True
@@ -271,7 +271,7 @@ def camera_group(
         else:
             position = rng.normal(scale=0.2, size=3)
             yaw, pitch = rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2)
-        if _free(position, layout):
+        if is_free(position, layout):
             break
     forward = np.array([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)])
     source = look_at(position, forward, np.deg2rad(rng.uniform(-5, 5)))
@@ -292,7 +292,7 @@ def camera_group(
         )
         relative = candidate[:3, :3] @ source[:3, :3].T
         angle = np.degrees(np.arccos(np.clip((np.trace(relative) - 1) / 2, -1, 1)))
-        if angle <= MAX_RELATIVE_ROTATION_DEG and _free(ref_position, layout):
+        if angle <= MAX_RELATIVE_ROTATION_DEG and is_free(ref_position, layout):
             extrinsics.append(candidate)
     return CameraGroup(
         intrinsics=torch.tensor(np.repeat(k[None], views, 0), dtype=torch.float32),

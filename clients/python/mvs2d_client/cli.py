@@ -11,10 +11,12 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from mvs2d_client import data
+from mvs2d_client import data, scan_outputs
 from mvs2d_client.client import Client
 from mvs2d_client.colmap import depths_in_view, read_colmap_text
 from mvs2d_client.errors import MVS2DError
+from mvs2d_client.fusion import FusionSettings, fuse
+from mvs2d_client.mesh import MeshSettings, TsdfMesh
 from mvs2d_client.metrics import NAMES, depth_metrics
 from mvs2d_client.scale import UnitScale, auto_unit_scale, given_unit_scale, parse_unit_scale
 from mvs2d_client.scene import (
@@ -52,32 +54,6 @@ def _load_matrices(paths: list[Path], size: int) -> np.ndarray:
 
 class UsageError(ValueError):
     """Options that do not fit the input: exit 2 with the message."""
-
-
-def _write_outputs(
-    out: Path,
-    stem: str,
-    result,
-    intrinsics: np.ndarray,
-    image: Path | None,
-    min_confidence: float,
-    metres_per_unit: float,
-):
-    """A frame's files: ``.npy`` and ``.ply`` in the poses' unit, the depth PNG in metric
-    millimetres, written last (it marks the frame done)."""
-    data.write_npy(out / f"{stem}_confidence.npy", result.confidence)
-    data.write_preview_png(out / f"{stem}_preview.png", result.depth)
-    colours = None
-    if image is not None:
-        try:
-            colours = data.read_rgb(image)
-        except ImportError:
-            colours = None  # the PLY gets a neutral colour without Pillow
-    data.write_ply(
-        out / f"{stem}.ply", result.depth, intrinsics, colours, result.confidence, min_confidence
-    )
-    data.write_npy(out / f"{stem}_depth.npy", result.depth)
-    data.write_depth_png(out / f"{stem}_depth.png", result.depth * metres_per_unit)
 
 
 def _units_line(unit_scale: UnitScale) -> str:
@@ -184,7 +160,7 @@ def scan_command(args: argparse.Namespace) -> int:
     poses = scene.poses
     todo, skipped, failed, metrics = [], 0, [], []
     for index, frame in enumerate(frames):
-        if (out / f"{frame.name}_depth.png").is_file():
+        if scan_outputs.is_done(out, frame.name):
             skipped += 1
         else:
             todo.append(index)
@@ -206,17 +182,10 @@ def scan_command(args: argparse.Namespace) -> int:
             np.stack([frames[i].intrinsics for i in views]),
             poses[views],
             convention,
-            unit_scale=metres_per_unit,
-        )
-        _write_outputs(
-            out,
-            frame.name,
-            result,
-            frame.intrinsics,
-            frame.image,
-            args.min_confidence,
+            args.axes,
             metres_per_unit,
         )
+        scan_outputs.write_frame(out, frame, result, args.min_confidence, metres_per_unit)
         return frame, result
 
     with (
@@ -256,7 +225,46 @@ def scan_command(args: argparse.Namespace) -> int:
                 print(f"  {name:>13} {np.nanmean([m[name] for m in metrics]):.4f}")
         else:
             print("--eval: no new frame with ground-truth depth")
+    if args.fuse or args.mesh:
+        _fuse_scan(args, scene, out)
     return 1 if failed else 0
+
+
+def _fuse_scan(args: argparse.Namespace, scene: Scene, out: Path) -> None:
+    """``--fuse`` / ``--mesh``: OUT/fused.ply (and OUT/mesh.ply) from the depth files in OUT."""
+    settings = FusionSettings(
+        neighbours=args.fuse_neighbours,
+        min_agreeing=args.fuse_agree,
+        max_relative_depth=args.fuse_depth_error,
+        max_pixel_error=args.fuse_pixel_error,
+        min_confidence=args.fuse_min_confidence,
+    )
+    mesh = None
+    if args.mesh:
+        mesh_settings = MeshSettings(args.mesh_voxel, args.mesh_truncation, args.mesh_max_depth)
+        try:
+            mesh = TsdfMesh(mesh_settings, scene.metres_per_unit())
+        except ImportError as err:
+            raise UsageError(str(err)) from None
+    frames, missing = scan_outputs.fusion_frames(scene, out, args.axes)
+    if not frames:
+        raise MVS2DError(f"--fuse: no frame of {args.folder} is done in {out}")
+    started = time.monotonic()
+    report = fuse(frames, out / "fused.ply", settings, consumer=mesh)
+    colour = "colour" if scan_outputs.colours_available() else "grey (no Pillow)"
+    print(
+        f"fused {report.points} points from {len(frames)} frames into {out / 'fused.ply'} "
+        f"(world frame of the poses, their unit; {colour}, normals; >= {settings.min_agreeing} of "
+        f"{settings.neighbours} neighbours within {settings.max_relative_depth:g} relative depth "
+        f"and {settings.max_pixel_error:g} px) in {time.monotonic() - started:.1f} s"
+        + (f"; {len(missing)} frames not done: {', '.join(missing)}" if missing else "")
+    )
+    if mesh is not None:
+        vertices, triangles = mesh.write(out / "mesh.ply")
+        print(
+            f"mesh: {vertices} vertices, {triangles} triangles into {out / 'mesh.ply'} "
+            f"(TSDF, voxel {args.mesh_voxel:g} m)"
+        )
 
 
 def _unit_scale_option(text: str) -> float | str:
@@ -365,6 +373,45 @@ def build_parser() -> argparse.ArgumentParser:
     )
     scan.add_argument("--min-depth", type=float, default=0.3)
     scan.add_argument("--max-depth", type=float, default=10.0)
+    scan.add_argument("--axes", default="opencv", choices=AXES, help="camera axes of the poses")
+    fusion = scan.add_argument_group("fusion (docs/fusion.md)")
+    defaults, mesh_defaults = FusionSettings(), MeshSettings()
+    fusion.add_argument("--fuse", action="store_true", help="write OUT/fused.ply")
+    fusion.add_argument(
+        "--mesh", action="store_true", help="also write OUT/mesh.ply (TSDF; the mesh extra)"
+    )
+    fusion.add_argument("--fuse-neighbours", type=int, default=defaults.neighbours)
+    fusion.add_argument(
+        "--fuse-agree", type=int, default=defaults.min_agreeing, help="neighbours that must agree"
+    )
+    fusion.add_argument(
+        "--fuse-depth-error",
+        type=float,
+        default=defaults.max_relative_depth,
+        help="relative depth difference for agreement",
+    )
+    fusion.add_argument(
+        "--fuse-pixel-error",
+        type=float,
+        default=defaults.max_pixel_error,
+        help="reprojection distance (pixels) for agreement",
+    )
+    fusion.add_argument("--fuse-min-confidence", type=float, default=defaults.min_confidence)
+    fusion.add_argument(
+        "--mesh-voxel", type=float, default=mesh_defaults.voxel_m, help="TSDF voxel (metres)"
+    )
+    fusion.add_argument(
+        "--mesh-truncation",
+        type=float,
+        default=mesh_defaults.truncation_m,
+        help="TSDF truncation (metres)",
+    )
+    fusion.add_argument(
+        "--mesh-max-depth",
+        type=float,
+        default=mesh_defaults.max_depth_m,
+        help="depths beyond (metres) are not integrated",
+    )
     scan.set_defaults(run=scan_command)
     return parser
 

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mvs2d_client.camera import back_project
+from mvs2d_client.ply import GREY, PlyWriter
 from mvs2d_client.png import encode_png
 
 
@@ -66,19 +68,10 @@ def write_ply(
     keep = np.isfinite(depth) & (depth > 0)
     if confidence is not None:
         keep &= confidence >= min_confidence
-    k_inv = np.linalg.inv(intrinsics)
-    pixels = np.stack([u[keep], v[keep], np.ones(keep.sum())], axis=1)
-    points = (pixels @ k_inv.T) * depth[keep][:, None]
-    rgb = colours[keep] if colours is not None else np.full((len(points), 3), 200, np.uint8)
-    header = (
-        "ply\nformat binary_little_endian 1.0\n"
-        f"element vertex {len(points)}\n"
-        "property float x\nproperty float y\nproperty float z\n"
-        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
-    ).encode()
-    record = np.zeros(len(points), dtype=[("xyz", "<f4", 3), ("rgb", "u1", 3)])
-    record["xyz"], record["rgb"] = points, rgb
-    _atomic_write(Path(path), header + record.tobytes())
+    points = back_project(np.asarray(intrinsics, np.float64), u[keep], v[keep], depth[keep])
+    rgb = colours[keep] if colours is not None else np.broadcast_to(GREY, (len(points), 3))
+    with PlyWriter(path) as ply:
+        ply.add(points, rgb)
     return len(points)
 
 

@@ -16,7 +16,7 @@ from mvs2d_client.scale import UnitScale, given_unit_scale
 POSE_CONVENTIONS = ("world_to_camera", "camera_to_world")
 AXES = ("opencv", "opengl")
 REFERENCE_BASELINE_M = (0.05, 0.6)
-"""Baselines (metres) a reference may have to its source: MVS2D's ScanNet triples are 0.1-0.4 m."""
+"""Baselines (metres) a reference may have to its source: MVS2D's ScanNet triples are 0.1-0.5 m."""
 TARGET_BASELINE_M = 0.2
 MAX_REFERENCE_ANGLE_DEG = 20.0
 

@@ -1,0 +1,301 @@
+"""Fusion evaluation: raw back-projection, consistency fusion and the TSDF mesh against known
+geometry, on rendered scan sequences and on the real ScanNet frames; and fusion's memory over
+a long sequence.
+
+    python benchmarks/fusion.py [--frames 20] [--seeds 7,8,11] [--size 480x640]
+
+Each rendered sequence (``model_export.data.sequences``: a camera panning along a room) is
+scanned by ``mvs2d-client scan`` against a live server on the bundled model, then:
+- raw: every pixel of every frame back-projected;
+- fusion: ``mvs2d-client scan --fuse`` with its defaults and a few other thresholds;
+- TSDF: the mesh's vertices (``--mesh`` defaults) from the fusion-filtered depth.
+Clouds are thinned to one point per 1 cm voxel, as is the ground truth (every frame's true depth
+back-projected). Accuracy: share of predicted points within 5/10 cm of the truth; completeness:
+share of true points within 5/10 cm of a prediction; F-score at 5 cm; median distance.
+Real frames (``$MVS2D_SHARED``, three ScanNet views): the issue's measure, points projected into
+frame 000002 where its ground truth is valid, median distance to that frame's true surface and
+its true points covered within 10 cm. Memory: peak RSS of fusing 50, 100 and 200 frames in a
+child process each. Prints the CPU first; times are noisy on a shared machine.
+"""
+
+import argparse
+import contextlib
+import io
+import json
+import os
+import re
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests"), str(ROOT / "clients" / "python")]
+
+from live_server import running_server  # noqa: E402
+
+from model_export.data.sequences import render_sequence  # noqa: E402
+from model_export.data.synthetic import TEST_SEED_BASE  # noqa: E402
+from model_export.validation import cpu_model  # noqa: E402
+from mvs2d_client.camera import back_project, project, to_camera, to_world  # noqa: E402
+from mvs2d_client.cli import main as client_main  # noqa: E402
+from mvs2d_client.fusion import FrameMaps, FusionFrame, fuse  # noqa: E402
+from service.settings import BUNDLED_MODEL  # noqa: E402
+
+SHARED = Path(os.environ.get("MVS2D_SHARED", ROOT.parent / "shared"))
+VOXEL_M = 0.01
+VARIANTS = {  # name: scan options (k: neighbours that must agree; relative depth error)
+    f"fusion k={k}, {error:g}%": ["--fuse-agree", str(k), "--fuse-depth-error", str(error / 100)]
+    for k, error in ((1, 2), (1, 5), (2, 1), (2, 2))
+}
+
+
+def thin(points: np.ndarray) -> np.ndarray:
+    """One point (the first) per :data:`VOXEL_M` voxel."""
+    if not len(points):
+        return points
+    _, first = np.unique(np.floor(points / VOXEL_M).astype(np.int64), axis=0, return_index=True)
+    return points[np.sort(first)]
+
+
+def scores(predicted: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Accuracy/completeness at 5 and 10 cm, F-score at 5 cm, median distance (m), points."""
+    predicted, truth = thin(predicted), thin(truth)
+    if not len(predicted):
+        return {"points": 0}
+    to_truth, _ = cKDTree(truth).query(predicted)
+    to_prediction, _ = cKDTree(predicted).query(truth)
+    result = {"points": len(predicted), "median_m": float(np.median(to_truth))}
+    for cm in (5, 10):
+        result[f"acc@{cm}cm"] = float(np.mean(to_truth < cm / 100))
+        result[f"comp@{cm}cm"] = float(np.mean(to_prediction < cm / 100))
+    a, c = result["acc@5cm"], result["comp@5cm"]
+    result["F@5cm"] = 2 * a * c / (a + c) if a + c else 0.0
+    return result
+
+
+def world_points(depth: np.ndarray, k: np.ndarray, world_to_camera: np.ndarray) -> np.ndarray:
+    """Back-projection [M, 3] of the pixels with depth > 0 (world frame)."""
+    v, u = np.nonzero(np.nan_to_num(depth) > 0)
+    return to_world(world_to_camera, back_project(k, u, v, depth[v, u]))
+
+
+def read_ply_points(path: Path) -> np.ndarray:
+    """xyz [M, 3] of a binary little-endian PLY with float x, y, z first (ours or Open3D's)."""
+    raw = path.read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    header = raw[:end].decode()
+    count = int(re.search(r"element vertex (\d+)", header)[1])
+    vertex_part = header.split("element vertex")[1].split("element")[0]
+    types = {"float": "<f4", "double": "<f8", "uchar": "u1", "uint8": "u1", "int": "<i4"}
+    fields = [
+        (name, types[kind]) for kind, name in re.findall(r"property (\w+) (\w+)", vertex_part)
+    ]
+    vertices = np.frombuffer(raw[end:], np.dtype(fields), count=count)
+    return np.stack([vertices["x"], vertices["y"], vertices["z"]], 1).astype(np.float64)
+
+
+def write_folder(root: Path, sequence: dict) -> None:
+    """A ScanNet-style folder (camera-to-world poses) of a rendered sequence."""
+    for sub in ("rgb", "depth", "pose"):
+        (root / sub).mkdir(parents=True)
+    np.savetxt(root / "intrinsics.txt", sequence["intrinsics"])
+    for i, (image, depth, pose) in enumerate(
+        zip(sequence["images"], sequence["depths"], sequence["world_to_camera"], strict=True)
+    ):
+        cv2.imwrite(
+            str(root / "rgb" / f"{i:06d}.jpg"), image[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 90]
+        )
+        cv2.imwrite(str(root / "depth" / f"{i:06d}.png"), np.round(depth * 1000).astype(np.uint16))
+        np.savetxt(root / "pose" / f"{i:06d}.txt", np.linalg.inv(pose))
+
+
+def run_client(args: list[str]) -> tuple[str, float]:
+    """``mvs2d-client ARGS`` in process: its stdout and seconds (frames that fail, such as a
+    frame with no reference, are printed and left out)."""
+    out = io.StringIO()
+    started = time.perf_counter()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()):
+        code = client_main(args)
+    for line in re.findall(r"^  failed .*$", out.getvalue(), re.MULTILINE):
+        print(f"  ({line.strip()})")
+    if code not in (0, 1) or "frames written" not in out.getvalue():
+        raise RuntimeError(f"mvs2d-client {' '.join(args)} exited {code}: {out.getvalue()}")
+    return out.getvalue(), time.perf_counter() - started
+
+
+def methods(
+    url: str, folder: Path, out: Path, frames: list[str], k: np.ndarray, poses, convention: str
+) -> dict:
+    """Each method's world points [M, 3] and seconds, after scanning ``folder`` (poses in
+    ``convention``; ``poses`` world-to-camera) into ``out``."""
+    scan = [
+        "--server",
+        url,
+        "scan",
+        str(folder),
+        "--out",
+        str(out),
+        "--pose-convention",
+        convention,
+    ]
+    _, scan_seconds = run_client(scan)
+    started = time.perf_counter()
+    done = [
+        (name, pose)
+        for name, pose in zip(frames, poses, strict=True)
+        if (out / f"{name}_depth.npy").is_file()
+    ]
+    raw = np.concatenate(
+        [world_points(np.load(out / f"{name}_depth.npy"), k, pose) for name, pose in done]
+    )
+    found = {"raw back-projection": (raw, time.perf_counter() - started)}
+    for name, options in VARIANTS.items():
+        _, seconds = run_client([*scan, "--fuse", *options])
+        found[name] = (read_ply_points(out / "fused.ply"), seconds)
+    _, seconds = run_client([*scan, "--mesh"])
+    found["TSDF mesh (defaults)"] = (read_ply_points(out / "mesh.ply"), seconds)
+    print(f"  scan: {scan_seconds:.1f} s for {len(frames)} frames")
+    return found
+
+
+def print_table(rows: list[tuple[str, dict, float]]) -> None:
+    keys = ["acc@5cm", "comp@5cm", "F@5cm", "acc@10cm", "comp@10cm", "median_m"]
+    print(f"  {'method':24} " + " ".join(f"{k:>9}" for k in keys) + f" {'points':>8} {'s':>6}")
+    for name, score, seconds in rows:
+        values = " ".join(f"{score.get(k, float('nan')):9.3f}" for k in keys)
+        print(f"  {name:24} {values} {score['points']:8d} {seconds:6.1f}")
+
+
+def rendered(url: str, seeds: list[int], frames: int, size: tuple[int, int], work: Path) -> dict:
+    results = {}
+    for seed in seeds:
+        sequence = render_sequence(TEST_SEED_BASE + seed, frames, size)
+        folder, out = work / f"seq{seed}", work / f"seq{seed}-out"
+        write_folder(folder, sequence)
+        k, poses = sequence["intrinsics"], sequence["world_to_camera"]
+        truth = np.concatenate(
+            [world_points(d, k, p) for d, p in zip(sequence["depths"], poses, strict=True)]
+        )
+        names = [f"{i:06d}" for i in range(frames)]
+        median = np.median(sequence["depths"][sequence["depths"] > 0])
+        print(f"sequence {seed}: {frames} frames {size[1]}x{size[0]}, median depth {median:.2f} m")
+        rows = [
+            (name, scores(points, truth), seconds)
+            for name, (points, seconds) in methods(
+                url, folder, out, names, k, poses, "camera_to_world"
+            ).items()
+        ]
+        print_table(rows)
+        results[seed] = {name: score for name, score, _ in rows}
+    return results
+
+
+def real_frames(url: str, work: Path) -> dict | None:
+    """The issue's measure on the three real frames: seen by 000002 where its truth is valid."""
+    folder = SHARED / "fixtures" / "scannet_scene0708_00"
+    if not folder.is_dir():
+        print(f"real frames: skipped ({folder} is absent)")
+        return None
+    k = np.loadtxt(folder / "intrinsics.txt")[:3, :3]
+    names = sorted(p.stem for p in (folder / "rgb").glob("*.jpg"))
+    poses = [np.loadtxt(folder / "pose" / f"{n}.txt") for n in names]  # world-to-camera files
+    truth_depth = cv2.imread(str(folder / "depth" / "000002.png"), cv2.IMREAD_UNCHANGED) / 1000.0
+    source = poses[names.index("000002")]
+    truth = world_points(truth_depth, k, source)
+    found = methods(url, folder, work / "real-out", names, k, poses, "world_to_camera")
+    own = np.load(work / "real-out" / "000002_depth.npy")
+    found["raw, frame 000002 alone"] = (world_points(own, k, source), 0.0)
+    print("real frames (ScanNet scene0708_00; points seen by 000002 where its truth is valid)")
+    print(f"  {'method':28} {'median_cm':>9} {'covered@10cm':>12} {'points':>8}")
+    results = {}
+    height, width = truth_depth.shape
+    truth_tree = cKDTree(truth)
+    for name, (points, _) in found.items():
+        x, y, z = project(k, to_camera(source, points))
+        u, v = np.round(x).astype(int), np.round(y).astype(int)
+        inside = (z > 0) & (u >= 0) & (u < width) & (v >= 0) & (v < height)
+        seen = points[inside][truth_depth[v[inside], u[inside]] > 0]
+        distance, _ = truth_tree.query(seen)
+        covered = np.mean(cKDTree(seen).query(truth)[0] < 0.10) if len(seen) else 0.0
+        results[name] = {
+            "median_m": float(np.median(distance)),
+            "covered@10cm": float(covered),
+            "points": len(seen),
+        }
+        print(f"  {name:28} {100 * np.median(distance):9.2f} {covered:12.3f} {len(seen):8d}")
+    return results
+
+
+def memory_child(frames: int) -> None:
+    """Fuse ``frames`` frames (a rendered 20-frame sequence's true depth with 1% noise, cycled
+    along a line so that every frame has neighbours) and print the peak RSS (MiB)."""
+    sequence = render_sequence(TEST_SEED_BASE + 7008, 20, (480, 640))
+    k, base = sequence["intrinsics"], sequence["world_to_camera"]
+    rng = np.random.default_rng(0)
+    inputs = []
+    for i in range(frames):
+        pose = base[i % 20].copy()
+        depth = sequence["depths"][i % 20]
+        maps = lambda d=depth: FrameMaps(d * rng.normal(1, 0.01, d.shape), np.ones_like(d), None)  # noqa: E731
+        inputs.append(FusionFrame(f"{i:06d}", k, pose, maps))
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    with tempfile.TemporaryDirectory() as out:
+        report = fuse(inputs, Path(out) / "fused.ply")
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(
+        json.dumps(
+            {"frames": frames, "points": report.points, "peak_mib": peak, "before_mib": before}
+        )
+    )
+
+
+def memory() -> list[dict]:
+    rows = []
+    for frames in (50, 100, 200):
+        done = subprocess.run(
+            [sys.executable, __file__, "--memory-child", str(frames)],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+        rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        row = rows[-1]
+        print(
+            f"  {frames:4d} frames: {row['points']:9d} points, peak RSS {row['peak_mib']:.0f} MiB "
+            f"(before fusing {row['before_mib']:.0f})"
+        )
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--frames", type=int, default=20)
+    parser.add_argument("--seeds", default="7007,7008", help="test-split room seeds (offsets)")
+    parser.add_argument("--size", default="480x640")
+    parser.add_argument("--json", type=Path, help="write the numbers here")
+    parser.add_argument("--memory-child", type=int, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.memory_child:
+        return memory_child(args.memory_child)
+    print(f"CPU: {cpu_model()}")
+    size = tuple(int(v) for v in args.size.split("x"))
+    results = {}
+    with tempfile.TemporaryDirectory() as work, running_server(BUNDLED_MODEL) as (url, _):
+        seeds = [int(s) for s in args.seeds.split(",") if s]
+        results["rendered"] = rendered(url, seeds, args.frames, size, Path(work))
+        results["real"] = real_frames(url, Path(work))
+    print("memory (fusion alone, child processes)")
+    results["memory"] = memory()
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()

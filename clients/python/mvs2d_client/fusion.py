@@ -1,0 +1,229 @@
+"""Consistency fusion of depth maps into one point cloud (numpy only), streamed frame by frame.
+
+For each frame, every pixel's depth is back-projected, projected into the frame's neighbours (the
+scan's reference rule, :func:`mvs2d_client.scene.choose_references`), and the neighbour's own
+depth there is back-projected and projected back. A neighbour *agrees* where that round trip
+lands within ``max_pixel_error`` pixels and ``max_relative_depth`` of the frame's depth. A pixel
+is kept where at least ``min_agreeing`` neighbours agree and its confidence passes
+``min_confidence``; its point is the mean of its own and the agreeing neighbours' points, with
+their mean colour and the normal of the frame's depth surface.
+
+Everything is in the world frame of the given poses and in their unit. Memory: one frame's maps
+and a bounded window of neighbours' (``window``); points go to disk as they are made.
+"""
+
+from collections import OrderedDict
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mvs2d_client.camera import back_project, project, to_camera, to_world
+from mvs2d_client.ply import GREY, PlyWriter
+from mvs2d_client.scene import choose_references
+
+
+@dataclass(frozen=True)
+class FusionSettings:
+    """The thresholds (defaults measured in docs/fusion.md)."""
+
+    neighbours: int = 4
+    """Views checked per frame, chosen as the scan chooses references."""
+    min_agreeing: int = 1
+    """Neighbours that must agree for a pixel to be kept."""
+    max_relative_depth: float = 0.02
+    """|reprojected depth - depth| / depth for agreement."""
+    max_pixel_error: float = 1.0
+    """Distance (pixels) between a pixel and its round trip through a neighbour."""
+    min_confidence: float = 0.0
+    """Pixels whose confidence is below are dropped."""
+    window: int = 8
+    """Frames' maps kept in memory at once (the others are read again when needed)."""
+
+    def __post_init__(self) -> None:
+        if self.neighbours < 1 or not 1 <= self.min_agreeing <= self.neighbours:
+            raise ValueError(
+                f"fusion: need 1 <= min_agreeing ({self.min_agreeing}) <= neighbours "
+                f"({self.neighbours})"
+            )
+        if self.max_relative_depth <= 0 or self.max_pixel_error <= 0:
+            raise ValueError("fusion: the depth and pixel thresholds must be > 0")
+        if self.window < self.neighbours + 1:
+            raise ValueError(f"fusion: window ({self.window}) must hold a frame and its neighbours")
+
+
+@dataclass
+class FrameMaps:
+    """What fusion reads of one frame: [H, W] ``depth`` (pose units; <= 0 or NaN: none),
+    [H, W] ``confidence`` in [0, 1], [H, W, 3] uint8 ``colour`` (None: grey)."""
+
+    depth: np.ndarray
+    confidence: np.ndarray
+    colour: np.ndarray | None
+
+
+@dataclass
+class FusionFrame:
+    """One frame's geometry and how to read its maps: ``intrinsics`` [3, 3] (pixels, at the
+    depth map's size), ``world_to_camera`` [4, 4] (OpenCV axes, pose units)."""
+
+    name: str
+    intrinsics: np.ndarray
+    world_to_camera: np.ndarray
+    read: Callable[[], FrameMaps]
+
+
+@dataclass
+class FilteredFrame:
+    """A frame's fused points (world frame, pose units): ``points`` and ``normals`` [M, 3]
+    float64, ``colours`` [M, 3] uint8; its ``depth`` [H, W] where kept (0 elsewhere) and its
+    ``colour`` image, for a TSDF."""
+
+    frame: FusionFrame
+    points: np.ndarray
+    normals: np.ndarray
+    colours: np.ndarray
+    depth: np.ndarray
+    colour: np.ndarray | None
+
+
+@dataclass
+class FusionReport:
+    """``points`` written, and ``kept`` points per frame name."""
+
+    points: int
+    kept: dict[str, int]
+
+
+class _MapCache:
+    """The maps of at most ``size`` frames, least recently used out first."""
+
+    def __init__(self, frames: list[FusionFrame], size: int) -> None:
+        self.frames, self.size = frames, size
+        self.maps: OrderedDict[int, FrameMaps] = OrderedDict()
+
+    def __getitem__(self, index: int) -> FrameMaps:
+        if index in self.maps:
+            self.maps.move_to_end(index)
+        else:
+            self.maps[index] = self.frames[index].read()
+            if len(self.maps) > self.size:
+                self.maps.popitem(last=False)
+        return self.maps[index]
+
+
+def fuse(
+    frames: list[FusionFrame],
+    path: str | Path,
+    settings: FusionSettings = FusionSettings(),
+    consumer: Callable[[FilteredFrame], None] | None = None,
+) -> FusionReport:
+    """Writes the fused cloud of ``frames`` to the PLY ``path`` (xyz, normals, colour), frame by
+    frame; ``consumer`` (e.g. a TSDF) sees each filtered frame too."""
+    kept = {}
+    with PlyWriter(path, normals=True) as ply:
+        for filtered in filter_frames(frames, settings):
+            ply.add(filtered.points, filtered.colours, filtered.normals)
+            kept[filtered.frame.name] = len(filtered.points)
+            if consumer is not None:
+                consumer(filtered)
+    return FusionReport(sum(kept.values()), kept)
+
+
+def filter_frames(
+    frames: list[FusionFrame], settings: FusionSettings = FusionSettings()
+) -> Iterator[FilteredFrame]:
+    """Each frame's consistent points, in frame order (see the module docstring)."""
+    poses = np.stack([frame.world_to_camera for frame in frames])
+    cache = _MapCache(frames, settings.window)
+    for index, frame in enumerate(frames):
+        neighbours = choose_references(poses, index, "world_to_camera", settings.neighbours)
+        own = cache[index]
+        yield _filter_one(frame, own, [(frames[j], cache[j]) for j in neighbours], settings)
+
+
+def _filter_one(
+    frame: FusionFrame,
+    own: FrameMaps,
+    neighbours: list[tuple[FusionFrame, FrameMaps]],
+    settings: FusionSettings,
+) -> FilteredFrame:
+    depth = np.nan_to_num(np.asarray(own.depth, np.float64), nan=0.0)
+    height, width = depth.shape
+    valid = (depth > 0) & (np.asarray(own.confidence) >= settings.min_confidence)
+    v, u = np.nonzero(valid)
+    d = depth[v, u]
+    camera = back_project(frame.intrinsics, u, v, d)
+    world = to_world(frame.world_to_camera, camera)
+    point_sum, colour_sum = world.copy(), _colours(own.colour, v, u).astype(np.float64)
+    agreeing = np.zeros(len(d), np.int64)
+    for other, maps in neighbours:
+        x, y, z = project(other.intrinsics, to_camera(other.world_to_camera, world))
+        ui, vi = np.round(x).astype(np.int64), np.round(y).astype(np.int64)
+        other_depth = np.nan_to_num(np.asarray(maps.depth, np.float64), nan=0.0)
+        oh, ow = other_depth.shape
+        inside = (z > 0) & (ui >= 0) & (ui < ow) & (vi >= 0) & (vi < oh)
+        ui, vi = np.where(inside, ui, 0), np.where(inside, vi, 0)
+        seen = np.where(inside, other_depth[vi, ui], 0.0)
+        back = to_world(other.world_to_camera, back_project(other.intrinsics, ui, vi, seen))
+        bx, by, bz = project(frame.intrinsics, to_camera(frame.world_to_camera, back))
+        pixel_error = np.hypot(bx - u, by - v)
+        agrees = (
+            inside
+            & (seen > 0)
+            & (bz > 0)
+            & (pixel_error <= settings.max_pixel_error)
+            & (np.abs(bz - d) <= settings.max_relative_depth * d)
+        )
+        agreeing += agrees
+        point_sum[agrees] += back[agrees]
+        colour_sum[agrees] += _colours(maps.colour, vi[agrees], ui[agrees])
+    keep = agreeing >= settings.min_agreeing
+    count = (agreeing[keep] + 1)[:, None]
+    normals = _normals(frame, depth)[v[keep], u[keep]]
+    kept_depth = np.zeros((height, width))
+    kept_depth[v[keep], u[keep]] = d[keep]
+    return FilteredFrame(
+        frame,
+        point_sum[keep] / count,
+        normals,
+        np.round(colour_sum[keep] / count).astype(np.uint8),
+        kept_depth,
+        own.colour,
+    )
+
+
+def _colours(colour: np.ndarray | None, v: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """[M, 3] uint8 colours at the pixels (grey without an image)."""
+    if colour is None:
+        return np.broadcast_to(GREY, (len(v), 3))
+    return np.asarray(colour)[v, u]
+
+
+def _normals(frame: FusionFrame, depth: np.ndarray) -> np.ndarray:
+    """[H, W, 3] world-frame unit normals of the depth surface, facing the camera: central
+    differences (one-sided at the image border); zero where a pixel they use has no depth."""
+    height, width = depth.shape
+    v, u = np.mgrid[0:height, 0:width]
+    points = back_project(frame.intrinsics, u.ravel(), v.ravel(), depth.ravel())
+    points = points.reshape(height, width, 3)
+    has = depth > 0
+    d_right, ok_right = _difference(points, has, axis=1)
+    d_down, ok_down = _difference(points, has, axis=0)
+    normal = np.cross(d_down, d_right)  # towards the camera for a fronto-parallel surface
+    facing = np.where(np.einsum("hwc,hwc->hw", normal, points) > 0, -1.0, 1.0)
+    normal *= (facing * (ok_right & ok_down))[..., None]
+    length = np.linalg.norm(normal, axis=2, keepdims=True)
+    normal = np.divide(normal, length, out=np.zeros_like(normal), where=length > 0)
+    return normal @ np.linalg.inv(frame.world_to_camera[:3, :3]).T
+
+
+def _difference(points: np.ndarray, has: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    """Differences of [H, W, 3] ``points`` along ``axis`` (central inside, one-sided at the two
+    ends) and where both pixels used have depth."""
+    after = np.take(points, np.r_[1 : points.shape[axis], points.shape[axis] - 1], axis=axis)
+    before = np.take(points, np.r_[0, 0 : points.shape[axis] - 1], axis=axis)
+    has_after = np.take(has, np.r_[1 : has.shape[axis], has.shape[axis] - 1], axis=axis)
+    has_before = np.take(has, np.r_[0, 0 : has.shape[axis] - 1], axis=axis)
+    return after - before, has_after & has_before

@@ -1,0 +1,85 @@
+"""The files ``mvs2d-client scan`` writes per frame, and reading them back for fusion.
+
+Per frame ``<name>``: ``_confidence.npy``, ``_preview.png``, ``.ply`` (camera frame),
+``_depth.npy`` (float32, the poses' unit) and, last, ``_depth.png`` (16-bit millimetres of metric
+depth), whose presence marks the frame done.
+"""
+
+from pathlib import Path
+
+import numpy as np
+
+from mvs2d_client import data
+from mvs2d_client.client import DepthResult
+from mvs2d_client.fusion import FrameMaps, FusionFrame
+from mvs2d_client.scene import Frame, Scene, opencv_world_to_camera
+
+
+def is_done(out: Path, name: str) -> bool:
+    """Whether frame ``name``'s outputs are complete in ``out``."""
+    return (out / f"{name}_depth.png").is_file()
+
+
+def write_frame(
+    out: Path,
+    frame: Frame,
+    result: DepthResult,
+    min_confidence: float,
+    metres_per_unit: float,
+) -> None:
+    """A frame's files, the depth PNG last (it marks the frame done)."""
+    stem = frame.name
+    data.write_npy(out / f"{stem}_confidence.npy", result.confidence)
+    data.write_preview_png(out / f"{stem}_preview.png", result.depth)
+    colours = _colour_or_none(frame.image)
+    data.write_ply(
+        out / f"{stem}.ply",
+        result.depth,
+        frame.intrinsics,
+        colours,
+        result.confidence,
+        min_confidence,
+    )
+    data.write_npy(out / f"{stem}_depth.npy", result.depth)
+    data.write_depth_png(out / f"{stem}_depth.png", result.depth * metres_per_unit)
+
+
+def fusion_frames(scene: Scene, out: Path, axes: str) -> tuple[list[FusionFrame], list[str]]:
+    """The done frames of ``scene`` in ``out`` as fusion inputs (maps read when fusion asks),
+    and the names of the frames that are not done."""
+    frames, missing = [], []
+    for frame in scene.frames:
+        if not is_done(out, frame.name):
+            missing.append(frame.name)
+            continue
+        world_to_camera = opencv_world_to_camera(frame.pose, scene.pose_convention, axes)
+        frames.append(
+            FusionFrame(frame.name, frame.intrinsics, world_to_camera, _reader(out, frame))
+        )
+    return frames, missing
+
+
+def colours_available() -> bool:
+    """Whether images can be read for colour (Pillow); without, points are grey."""
+    import importlib.util
+
+    return importlib.util.find_spec("PIL") is not None
+
+
+def _reader(out: Path, frame: Frame):
+    def read() -> FrameMaps:
+        depth = np.load(out / f"{frame.name}_depth.npy")
+        confidence = np.load(out / f"{frame.name}_confidence.npy")
+        colour = _colour_or_none(frame.image)
+        if colour is not None and colour.shape[:2] != depth.shape:
+            raise ValueError(
+                f"{frame.name}: image {colour.shape[1]}x{colour.shape[0]} and depth "
+                f"{depth.shape[1]}x{depth.shape[0]} differ"
+            )
+        return FrameMaps(depth, confidence, colour)
+
+    return read
+
+
+def _colour_or_none(image: Path) -> np.ndarray | None:
+    return data.read_rgb(image) if colours_available() else None

@@ -1,0 +1,155 @@
+"""Consistency fusion and the TSDF mesh on a scene of known geometry (``box_room``), and
+``scan --fuse --mesh`` on the sample scene against a live server."""
+
+import re
+from pathlib import Path
+
+import box_room
+import numpy as np
+import pytest
+from conftest import EXAMPLE
+from PIL import Image
+from plyfile import PlyData
+
+from mvs2d_client import data
+from mvs2d_client.cli import main
+from mvs2d_client.fusion import FrameMaps, FusionFrame, FusionSettings, fuse
+from mvs2d_client.scene import opencv_world_to_camera
+
+FRAMES = 12
+ON_SURFACE_M = 0.02
+"""Fused points of exact depth lie within 2 cm of the surface: a point is the mean of points on
+the surface, off it only where they straddle an edge (within the 1% depth agreement)..."""
+NEAR_SURFACE_M, NEAR_SURFACE_SHARE = 1e-3, 0.98
+"""... and 98% of them within 1 mm (measured: 99.0%; the median is float32 rounding)."""
+
+OPENGL = np.diag([1.0, -1, -1, 1])
+
+
+def exact_frames(wrong: int | None = None) -> list[FusionFrame]:
+    """The box room's frames with exact depth (frame ``wrong``: depth x 1.3)."""
+    frames = []
+    for i, pose in enumerate(box_room.camera_to_world(FRAMES)):
+        depth = box_room.render_depth(pose) * (1.3 if i == wrong else 1.0)
+        maps = FrameMaps(depth, np.ones_like(depth), box_room.colour(depth.shape))
+        frames.append(FusionFrame(f"{i:06d}", box_room.K, np.linalg.inv(pose), lambda m=maps: m))
+    return frames
+
+
+def read_points(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """xyz, normals and colours [M, 3] of a fused PLY, read with plyfile."""
+    vertex = PlyData.read(str(path))["vertex"]
+    column = lambda *names: np.stack([np.asarray(vertex[n]) for n in names], 1)  # noqa: E731
+    return column("x", "y", "z"), column("nx", "ny", "nz"), column("red", "green", "blue")
+
+
+def test_exact_depth_fuses_onto_the_surface(tmp_path: Path) -> None:
+    report = fuse(exact_frames(), tmp_path / "fused.ply")
+    points, normals, colours = read_points(tmp_path / "fused.ply")
+    assert len(points) == report.points > 0.5 * FRAMES * np.prod(box_room.SIZE)
+    distance = box_room.surface_distance(points.astype(np.float64))
+    assert np.mean(distance < NEAR_SURFACE_M) > NEAR_SURFACE_SHARE and distance.max() < ON_SURFACE_M
+    lengths = np.linalg.norm(normals, axis=1)
+    assert np.mean(np.abs(lengths - 1) < 1e-3) > 0.95  # unit normals (0 only at depth edges)
+    floor = np.abs(points[:, 2]) < 1e-3  # on the floor (z = 0): normals point up
+    assert floor.sum() > 100 and np.mean(normals[floor, 2] > 0.99) > 0.9
+    assert colours.dtype == np.uint8 and len(np.unique(colours[:, 0])) > 10
+
+
+def test_a_frame_no_neighbour_confirms_leaves_no_points(tmp_path: Path) -> None:
+    """Frame 5's depth is 1.3x the truth. With two agreeing views within 1% required, nothing of
+    it is kept; with the defaults (one view, 2%), under 1% (pixels whose wrong ray happens to meet another
+    surface where a neighbour sees it), and all kept points stay on the surface."""
+    wrong, pixels = 5, np.prod(box_room.SIZE)
+    strict = fuse(
+        exact_frames(wrong),
+        tmp_path / "strict.ply",
+        FusionSettings(min_agreeing=2, max_relative_depth=0.01),
+    )
+    assert strict.kept[f"{wrong:06d}"] == 0
+    default = fuse(exact_frames(wrong), tmp_path / "fused.ply")
+    assert default.kept[f"{wrong:06d}"] < 0.01 * pixels
+    assert all(default.kept[f"{i:06d}"] > 0.8 * pixels for i in range(FRAMES) if i != wrong)
+    for name in ("strict.ply", "fused.ply"):
+        points, _, _ = read_points(tmp_path / name)
+        assert box_room.surface_distance(points.astype(np.float64)).max() < ON_SURFACE_M
+
+
+def test_fusion_settings_are_checked() -> None:
+    with pytest.raises(ValueError, match="min_agreeing"):
+        FusionSettings(neighbours=2, min_agreeing=3)
+    with pytest.raises(ValueError, match="window"):
+        FusionSettings(neighbours=4, window=3)
+
+
+def done_scan(root: Path, convention: str, axes: str, wrong: int | None = None) -> Path:
+    """A ScanNet-style folder of the box room with poses in ``convention`` and ``axes``, and in
+    ``root/out`` the files of a finished scan with exact depth (frame ``wrong``: x 1.3)."""
+    for sub in ("rgb", "pose", "out"):
+        (root / sub).mkdir(parents=True)
+    np.savetxt(root / "intrinsics.txt", box_room.K)
+    for i, pose in enumerate(box_room.camera_to_world(FRAMES)):
+        name = f"{i:06d}"
+        depth = (box_room.render_depth(pose) * (1.3 if i == wrong else 1.0)).astype(np.float32)
+        Image.fromarray(box_room.colour(depth.shape)).save(root / "rgb" / f"{name}.jpg")
+        given = pose @ OPENGL if axes == "opengl" else pose
+        given = np.linalg.inv(given) if convention == "world_to_camera" else given
+        np.savetxt(root / "pose" / f"{name}.txt", given)
+        np.testing.assert_allclose(
+            opencv_world_to_camera(given, convention, axes) @ pose, np.eye(4), atol=1e-9
+        )
+        data.write_npy(root / "out" / f"{name}_depth.npy", depth)
+        data.write_npy(root / "out" / f"{name}_confidence.npy", np.ones_like(depth))
+        data.write_depth_png(root / "out" / f"{name}_depth.png", depth)
+    return root
+
+
+@pytest.mark.parametrize("axes", ["opencv", "opengl"])
+@pytest.mark.parametrize("convention", ["world_to_camera", "camera_to_world"])
+def test_scan_fuse_writes_the_world_frame(tmp_path: Path, capsys, convention, axes) -> None:
+    """``scan --fuse`` on a finished scan reads the files on disk (no server is running) and
+    writes points in the world frame of the poses, whatever their convention and axes."""
+    folder = done_scan(tmp_path / "room", convention, axes, wrong=7)
+    options = ["--pose-convention", convention, "--axes", axes, "--fuse"]
+    server = ["--server", "http://127.0.0.1:9", "--retries", "0"]
+    assert main([*server, "scan", str(folder), "--out", str(folder / "out"), *options]) == 0
+    summary = capsys.readouterr().out
+    assert f"0 frames written, {FRAMES} already done, 0 failed" in summary
+    count = int(re.search(r"fused (\d+) points from 12 frames", summary)[1])
+    points, _, _ = read_points(folder / "out" / "fused.ply")
+    assert len(points) == count > 0
+    distance = box_room.surface_distance(points.astype(np.float64))
+    assert np.mean(distance < NEAR_SURFACE_M) > NEAR_SURFACE_SHARE and distance.max() < ON_SURFACE_M
+    # nothing of frame 7, whose depth file is 1.3x the truth: its points would lie off the surface
+
+
+def test_tsdf_mesh_of_exact_depth(tmp_path: Path) -> None:
+    pytest.importorskip("open3d", reason="the mesh extra (Open3D) is not importable here")
+    from mvs2d_client.mesh import MeshSettings, TsdfMesh
+
+    mesh = TsdfMesh(MeshSettings(voxel_m=0.04, truncation_m=0.16), metres_per_unit=1.0)
+    fuse(exact_frames(), tmp_path / "fused.ply", consumer=mesh)
+    vertices, triangles = mesh.write(tmp_path / "mesh.ply")
+    ply = PlyData.read(str(tmp_path / "mesh.ply"))
+    assert ply["vertex"].count == vertices > 1000 and ply["face"].count == triangles > 1000
+    xyz = np.stack([np.asarray(ply["vertex"][n], np.float64) for n in "xyz"], 1)
+    distance = box_room.surface_distance(xyz)
+    assert np.median(distance) < 0.01 and np.percentile(distance, 95) < 0.04  # a voxel
+
+
+def test_scan_fuse_and_mesh_on_the_sample(server, tmp_path: Path, capsys) -> None:
+    pytest.importorskip("open3d", reason="the mesh extra (Open3D) is not importable here")
+    out = tmp_path / "out"
+    args = ["--server", server.url, "scan", str(EXAMPLE), "--out", str(out)]
+    args += ["--pose-convention", "camera_to_world"]
+    assert main([*args, "--fuse", "--mesh"]) == 0
+    first = capsys.readouterr().out
+    assert "4 frames written" in first and "mesh: " in first
+    count = int(re.search(r"fused (\d+) points from 4 frames", first)[1])
+    assert PlyData.read(str(out / "fused.ply"))["vertex"].count == count > 0
+    assert PlyData.read(str(out / "mesh.ply"))["face"].count > 0
+    before = (out / "000001_depth.npy").stat().st_mtime_ns
+    assert main([*args, "--fuse"]) == 0  # resumed: nothing to compute, fused from the files
+    second = capsys.readouterr().out
+    assert "0 frames written, 4 already done" in second and f"fused {count} points" in second
+    assert (out / "000001_depth.npy").stat().st_mtime_ns == before
