@@ -14,8 +14,8 @@ back-projected). Accuracy: share of predicted points within 5/10 cm of the truth
 share of true points within 5/10 cm of a prediction; F-score at 5 cm; median distance.
 Real frames (``$MVS2D_SHARED``, three ScanNet views): the issue's measure, points projected into
 frame 000002 where its ground truth is valid, median distance to that frame's true surface and
-its true points covered within 10 cm. Memory: peak RSS of fusing 50, 100 and 200 frames in a
-child process each. Prints the CPU first; times are noisy on a shared machine.
+its true points covered within 10 cm. Memory: the peak that fusing 50, 100 and 200 frames
+allocates (tracemalloc), in a child process each. Prints the CPU first; times are noisy on a shared machine.
 """
 
 import argparse
@@ -29,6 +29,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import tracemalloc
 from pathlib import Path
 
 import cv2
@@ -245,15 +246,12 @@ def memory_child(frames: int) -> None:
         depth = sequence["depths"][i % 20]
         maps = lambda d=depth: FrameMaps(d * rng.normal(1, 0.01, d.shape), np.ones_like(d), None)  # noqa: E731
         inputs.append(FusionFrame(f"{i:06d}", k, pose, maps))
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    tracemalloc.start()  # numpy reports its buffers to tracemalloc
     with tempfile.TemporaryDirectory() as out:
         report = fuse(inputs, Path(out) / "fused.ply")
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(
-        json.dumps(
-            {"frames": frames, "points": report.points, "peak_mib": peak, "before_mib": before}
-        )
-    )
+    peak = tracemalloc.get_traced_memory()[1] / 2**20
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps({"frames": frames, "points": report.points, "peak_mib": peak, "rss_mib": rss}))
 
 
 def memory() -> list[dict]:
@@ -268,8 +266,8 @@ def memory() -> list[dict]:
         rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
         row = rows[-1]
         print(
-            f"  {frames:4d} frames: {row['points']:9d} points, peak RSS {row['peak_mib']:.0f} MiB "
-            f"(before fusing {row['before_mib']:.0f})"
+            f"  {frames:4d} frames: {row['points']:9d} points, peak allocated while fusing "
+            f"{row['peak_mib']:.0f} MiB (process peak RSS, with the rendering: {row['rss_mib']:.0f})"
         )
     return rows
 

@@ -137,19 +137,32 @@ def test_tsdf_mesh_of_exact_depth(tmp_path: Path) -> None:
     assert np.median(distance) < 0.01 and np.percentile(distance, 95) < 0.04  # a voxel
 
 
-def test_scan_fuse_and_mesh_on_the_sample(server, tmp_path: Path, capsys) -> None:
+def test_scan_mesh_of_a_done_scan(tmp_path: Path, capsys) -> None:
     pytest.importorskip("open3d", reason="the mesh extra (Open3D) is not importable here")
+    folder = done_scan(tmp_path / "room", "camera_to_world", "opencv")
+    options = ["--pose-convention", "camera_to_world", "--mesh", "--mesh-voxel", "0.04"]
+    assert main(["scan", str(folder), "--out", str(folder / "out"), *options]) == 0
+    summary = capsys.readouterr().out
+    vertices, triangles = (
+        int(v) for v in re.search(r"mesh: (\d+) vertices, (\d+) triangles", summary).groups()
+    )
+    ply = PlyData.read(str(folder / "out" / "mesh.ply"))
+    assert ply["vertex"].count == vertices > 1000 and ply["face"].count == triangles > 1000
+    xyz = np.stack([np.asarray(ply["vertex"][n], np.float64) for n in "xyz"], 1)
+    assert np.median(box_room.surface_distance(xyz)) < 0.01
+
+
+def test_scan_fuse_on_the_sample_and_resumed(server, tmp_path: Path, capsys) -> None:
     out = tmp_path / "out"
     args = ["--server", server.url, "scan", str(EXAMPLE), "--out", str(out)]
-    args += ["--pose-convention", "camera_to_world"]
-    assert main([*args, "--fuse", "--mesh"]) == 0
+    args += ["--pose-convention", "camera_to_world", "--fuse"]
+    assert main(args) == 0
     first = capsys.readouterr().out
-    assert "4 frames written" in first and "mesh: " in first
+    assert "4 frames written" in first
     count = int(re.search(r"fused (\d+) points from 4 frames", first)[1])
-    assert PlyData.read(str(out / "fused.ply"))["vertex"].count == count > 0
-    assert PlyData.read(str(out / "mesh.ply"))["face"].count > 0
+    assert PlyData.read(str(out / "fused.ply"))["vertex"].count == count
     before = (out / "000001_depth.npy").stat().st_mtime_ns
-    assert main([*args, "--fuse"]) == 0  # resumed: nothing to compute, fused from the files
+    assert main(args) == 0  # resumed: nothing to compute, fused from the files
     second = capsys.readouterr().out
     assert "0 frames written, 4 already done" in second and f"fused {count} points" in second
     assert (out / "000001_depth.npy").stat().st_mtime_ns == before
