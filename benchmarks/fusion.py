@@ -51,9 +51,19 @@ from service.settings import BUNDLED_MODEL  # noqa: E402
 
 SHARED = Path(os.environ.get("MVS2D_SHARED", ROOT.parent / "shared"))
 VOXEL_M = 0.01
-VARIANTS = {  # name: scan options (k: neighbours that must agree; relative depth error)
-    f"fusion k={k}, {error:g}%": ["--fuse-agree", str(k), "--fuse-depth-error", str(error / 100)]
-    for k, error in ((1, 2), (1, 5), (2, 1), (2, 2))
+SETTINGS = (  # (k neighbours that must agree, relative depth error, pixel error, min confidence)
+    (1, 0.02, 1, 0.0),
+    (1, 0.05, 2, 0.0),
+    (1, 0.10, 4, 0.0),
+    (1, 0.10, 4, 0.3),
+    (2, 0.05, 2, 0.0),
+)
+VARIANTS = {
+    f"fusion k={k} {100 * depth:g}% {pixels}px c>={confidence:g}": [
+        *("--fuse-agree", str(k), "--fuse-depth-error", str(depth)),
+        *("--fuse-pixel-error", str(pixels), "--fuse-min-confidence", str(confidence)),
+    ]
+    for k, depth, pixels, confidence in SETTINGS
 }
 
 

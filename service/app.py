@@ -11,12 +11,12 @@ from service.engine import DepthEngine
 from service.middleware import RequestContext
 from service.observability import Metrics
 from service.queue import InferenceQueue
-from service.routes import depth, operations
+from service.routes import depth, inference_protocol, operations
 from service.settings import Settings
 from service.state import ServiceState
 
 log = logging.getLogger("mvs2d.service")
-ROUTERS = (depth.router, operations.router)
+ROUTERS = (depth.router, operations.router, inference_protocol.router)
 
 
 def create_app(settings: Settings, engine: DepthEngine) -> FastAPI:

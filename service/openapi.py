@@ -3,7 +3,13 @@
 
 from service.problems import PROBLEM_MEDIA_TYPE
 from service.responses import NPZ_MEDIA_TYPE
-from service.schemas import DepthJSONRequest, DepthJSONResponse, DepthOptions, Problem
+from service.schemas import (
+    DepthJSONRequest,
+    DepthJSONResponse,
+    DepthOptions,
+    Problem,
+    ProtocolError,
+)
 
 _IMAGE = {"type": "string", "format": "binary", "description": "JPEG or PNG, 8- or 16-bit"}
 DEPTH_REQUEST = {
@@ -31,6 +37,29 @@ DEPTH_REQUEST = {
     }
 }
 PROBLEM = {"model": Problem, "content": {PROBLEM_MEDIA_TYPE: {}}}
+PROTOCOL_ERROR = {"model": ProtocolError}
+V2_INFER_REQUEST = {
+    "requestBody": {
+        "required": True,
+        "description": "An Open Inference Protocol request: inputs source and references (BYTES: "
+        "base64 strings in JSON, raw with the binary extension), intrinsics and poses (FP32 or "
+        "FP64); parameters pose_convention (required), axes, unit_scale, working_resolution "
+        "('HxW'), binary_data_output.",
+        "content": {"application/json": {"schema": {"type": "object"}}},
+    }
+}
+V2_INFER_RESPONSES = {
+    200: {
+        "content": {"application/octet-stream": {}},
+        "description": "the output tensors as JSON, or a JSON header and binary tensors "
+        "(Inference-Header-Content-Length)",
+    },
+    400: PROTOCOL_ERROR,
+    413: PROTOCOL_ERROR,
+    415: PROTOCOL_ERROR,
+    422: PROTOCOL_ERROR,
+    503: PROTOCOL_ERROR,
+}
 DEPTH_RESPONSES = {
     200: {
         "model": DepthJSONResponse,

@@ -126,3 +126,9 @@ class ModelInfo(BaseModel):
     validation: dict[str, dict] = Field(
         description="reduced-precision paths measured against fp32 at export, by provider/precision"
     )
+
+
+class ProtocolError(BaseModel):
+    """An Open Inference Protocol error: the message names the tensor or parameter."""
+
+    error: str
