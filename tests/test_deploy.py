@@ -40,3 +40,35 @@ def test_the_deployment_matches_the_service_settings() -> None:
     assert env["MVS2D_THREADS"] == container["resources"]["limits"]["cpu"]
     assert pod["terminationGracePeriodSeconds"] > float(env["MVS2D_DRAIN_SECONDS"])
     assert container["ports"][0]["containerPort"] == 8000
+
+
+def test_the_kserve_predictor_is_a_valid_container_on_the_v2_routes(tmp_path: Path) -> None:
+    """kubernetes-validate knows no KServe CRD: the predictor's pod part (containers, volumes)
+    is validated as a Pod, and its probes and port are checked against the service."""
+    from service.app import ROUTERS
+
+    service = yaml.safe_load((ROOT / "deploy" / "kserve" / "inferenceservice.yaml").read_text())
+    assert (service["apiVersion"], service["kind"]) == (
+        "serving.kserve.io/v1beta1",
+        "InferenceService",
+    )
+    predictor = service["spec"]["predictor"]
+    pod = {
+        "apiVersion": "v1",
+        "kind": "Pod",
+        "metadata": {"name": "mvs2d-predictor"},
+        "spec": {"containers": predictor["containers"], "volumes": predictor["volumes"]},
+    }
+    (tmp_path / "pod.yaml").write_text(yaml.safe_dump(pod))
+    command = [shutil.which("kubernetes-validate") or "kubernetes-validate", "--strict"]
+    done = subprocess.run([*command, str(tmp_path / "pod.yaml")], capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr
+    container = predictor["containers"][0]
+    env = {e["name"]: e["value"] for e in container["env"]}
+    routes = {route.path for router in ROUTERS for route in router.routes}
+    for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
+        assert container[probe]["httpGet"]["path"] in routes, probe
+        assert container[probe]["httpGet"]["port"] == int(env["MVS2D_PORT"])
+    assert container["ports"][0]["containerPort"] == int(env["MVS2D_PORT"]) == 8080
+    assert env["MVS2D_THREADS"] == container["resources"]["limits"]["cpu"]
+    assert predictor["containerConcurrency"] == int(env["MVS2D_QUEUE_SIZE"])
