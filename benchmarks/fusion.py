@@ -171,7 +171,7 @@ def methods(
         _, seconds = run_client([*scan, "--fuse", *options])
         found[name] = (read_ply_points(out / "fused.ply"), seconds)
     _, seconds = run_client([*scan, "--mesh"])
-    found["TSDF mesh (defaults)"] = (read_ply_points(out / "mesh.ply"), seconds)
+    found["TSDF mesh (--mesh defaults)"] = (read_ply_points(out / "mesh.ply"), seconds)
     print(f"  scan: {scan_seconds:.1f} s for {len(frames)} frames")
     return found
 

@@ -32,9 +32,9 @@ class FusionSettings:
     """Views checked per frame, chosen as the scan chooses references."""
     min_agreeing: int = 1
     """Neighbours that must agree for a pixel to be kept."""
-    max_relative_depth: float = 0.02
+    max_relative_depth: float = 0.10
     """|reprojected depth - depth| / depth for agreement."""
-    max_pixel_error: float = 1.0
+    max_pixel_error: float = 4.0
     """Distance (pixels) between a pixel and its round trip through a neighbour."""
     min_confidence: float = 0.0
     """Pixels whose confidence is below are dropped."""

@@ -17,6 +17,10 @@ from mvs2d_client.fusion import FrameMaps, FusionFrame, FusionSettings, fuse
 from mvs2d_client.scene import opencv_world_to_camera
 
 FRAMES = 12
+EXACT = FusionSettings(max_relative_depth=0.01, max_pixel_error=1.0)
+"""Agreement within 1% and 1 px, for exact depth (the defaults, 10% and 4 px, are for
+estimated depth; a mean across an edge may then lie up to 10% of the depth off the surface)."""
+EXACT_OPTIONS = ["--fuse-depth-error", "0.01", "--fuse-pixel-error", "1"]
 ON_SURFACE_M = 0.02
 """Fused points of exact depth lie within 2 cm of the surface: a point is the mean of points on
 the surface, off it only where they straddle an edge (within the 1% depth agreement)..."""
@@ -44,7 +48,7 @@ def read_points(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def test_exact_depth_fuses_onto_the_surface(tmp_path: Path) -> None:
-    report = fuse(exact_frames(), tmp_path / "fused.ply")
+    report = fuse(exact_frames(), tmp_path / "fused.ply", EXACT)
     points, normals, colours = read_points(tmp_path / "fused.ply")
     assert len(points) == report.points > 0.5 * FRAMES * np.prod(box_room.SIZE)
     distance = box_room.surface_distance(points.astype(np.float64))
@@ -58,7 +62,7 @@ def test_exact_depth_fuses_onto_the_surface(tmp_path: Path) -> None:
 
 def test_a_frame_no_neighbour_confirms_leaves_no_points(tmp_path: Path) -> None:
     """Frame 5's depth is 1.3x the truth. With two agreeing views within 1% required, nothing of
-    it is kept; with the defaults (one view, 2%), under 1% (pixels whose wrong ray happens to meet another
+    it is kept; with one (the defaults, or within 1%), under 1% (pixels whose wrong ray happens to meet another
     surface where a neighbour sees it), and all kept points stay on the surface."""
     wrong, pixels = 5, np.prod(box_room.SIZE)
     strict = fuse(
@@ -70,7 +74,9 @@ def test_a_frame_no_neighbour_confirms_leaves_no_points(tmp_path: Path) -> None:
     default = fuse(exact_frames(wrong), tmp_path / "fused.ply")
     assert default.kept[f"{wrong:06d}"] < 0.01 * pixels
     assert all(default.kept[f"{i:06d}"] > 0.8 * pixels for i in range(FRAMES) if i != wrong)
-    for name in ("strict.ply", "fused.ply"):
+    exact = fuse(exact_frames(wrong), tmp_path / "exact.ply", EXACT)
+    assert exact.kept[f"{wrong:06d}"] < 0.01 * pixels
+    for name in ("strict.ply", "exact.ply"):
         points, _, _ = read_points(tmp_path / name)
         assert box_room.surface_distance(points.astype(np.float64)).max() < ON_SURFACE_M
 
@@ -110,7 +116,7 @@ def test_scan_fuse_writes_the_world_frame(tmp_path: Path, capsys, convention, ax
     """``scan --fuse`` on a finished scan reads the files on disk (no server is running) and
     writes points in the world frame of the poses, whatever their convention and axes."""
     folder = done_scan(tmp_path / "room", convention, axes, wrong=7)
-    options = ["--pose-convention", convention, "--axes", axes, "--fuse"]
+    options = ["--pose-convention", convention, "--axes", axes, "--fuse", *EXACT_OPTIONS]
     server = ["--server", "http://127.0.0.1:9", "--retries", "0"]
     assert main([*server, "scan", str(folder), "--out", str(folder / "out"), *options]) == 0
     summary = capsys.readouterr().out
@@ -128,7 +134,7 @@ def test_tsdf_mesh_of_exact_depth(tmp_path: Path) -> None:
     from mvs2d_client.mesh import MeshSettings, TsdfMesh
 
     mesh = TsdfMesh(MeshSettings(voxel_m=0.04, truncation_m=0.16), metres_per_unit=1.0)
-    fuse(exact_frames(), tmp_path / "fused.ply", consumer=mesh)
+    fuse(exact_frames(), tmp_path / "fused.ply", EXACT, consumer=mesh)
     vertices, triangles = mesh.write(tmp_path / "mesh.ply")
     ply = PlyData.read(str(tmp_path / "mesh.ply"))
     assert ply["vertex"].count == vertices > 1000 and ply["face"].count == triangles > 1000
@@ -140,7 +146,14 @@ def test_tsdf_mesh_of_exact_depth(tmp_path: Path) -> None:
 def test_scan_mesh_of_a_done_scan(tmp_path: Path, capsys) -> None:
     pytest.importorskip("open3d", reason="the mesh extra (Open3D) is not importable here")
     folder = done_scan(tmp_path / "room", "camera_to_world", "opencv")
-    options = ["--pose-convention", "camera_to_world", "--mesh", "--mesh-voxel", "0.04"]
+    options = [
+        "--pose-convention",
+        "camera_to_world",
+        "--mesh",
+        "--mesh-voxel",
+        "0.04",
+        *EXACT_OPTIONS,
+    ]
     assert main(["scan", str(folder), "--out", str(folder / "out"), *options]) == 0
     summary = capsys.readouterr().out
     vertices, triangles = (
