@@ -6,13 +6,21 @@ depth), whose presence marks the frame done.
 """
 
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
 from mvs2d_client import data
-from mvs2d_client.client import DepthResult
 from mvs2d_client.fusion import FrameMaps, FusionFrame
 from mvs2d_client.scene import Frame, Scene, opencv_world_to_camera
+
+
+class DepthMapsLike(Protocol):
+    """What a frame's files are made of: [H, W] float32 ``depth`` (pose units) and
+    ``confidence`` (the SDK's DepthResult, or the engine's DepthMaps in ``mvs2d-batch``)."""
+
+    depth: np.ndarray
+    confidence: np.ndarray
 
 
 def is_done(out: Path, name: str) -> bool:
@@ -23,7 +31,7 @@ def is_done(out: Path, name: str) -> bool:
 def write_frame(
     out: Path,
     frame: Frame,
-    result: DepthResult,
+    result: DepthMapsLike,
     min_confidence: float,
     metres_per_unit: float,
 ) -> None:

@@ -1,0 +1,68 @@
+"""``mvs2d-batch`` in local Ray mode on a small folder: the same files as the HTTP scan, frame
+by frame, and a second run skips what is done."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+from live_server import running_server
+
+from mvs2d_client.cli import main as client_main
+
+from fixtures import EXAMPLE
+
+FRAMES = ("000000", "000001", "000002")
+
+
+def small_folder(root: Path) -> Path:
+    """The sample scene's first three frames at 160x120, camera-to-world poses."""
+    for sub in ("rgb", "pose"):
+        (root / sub).mkdir(parents=True)
+    for stem in FRAMES:
+        image = cv2.imread(str(EXAMPLE / "rgb" / f"{stem}.jpg"))
+        cv2.imwrite(
+            str(root / "rgb" / f"{stem}.jpg"),
+            cv2.resize(image, (160, 120), interpolation=cv2.INTER_AREA),
+        )
+        (root / "pose" / f"{stem}.txt").write_text((EXAMPLE / "pose" / f"{stem}.txt").read_text())
+    np.savetxt(
+        root / "intrinsics.txt", np.loadtxt(EXAMPLE / "intrinsics.txt") * [[0.25], [0.25], [1]]
+    )
+    return root
+
+
+def batch(folder: Path, out: Path, model: Path) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "mvs2d_batch.cli", str(folder), "--out", str(out)]
+    command += ["--pose-convention", "camera_to_world", "--model", str(model)]
+    command += ["--provider", "cpu", "--precision", "fp32", "--threads", "2"]
+    return subprocess.run(command, capture_output=True, text=True, timeout=600)
+
+
+def test_batch_writes_what_the_scan_writes(tmp_path: Path, exported_models) -> None:
+    model = exported_models("scannet")
+    folder = small_folder(tmp_path / "room")
+    with running_server(model, provider="cpu", precision="fp32") as (url, _):
+        scan = ["--server", url, "scan", str(folder), "--out", str(tmp_path / "http")]
+        assert client_main([*scan, "--pose-convention", "camera_to_world"]) == 0
+    done = batch(folder, tmp_path / "batch", model)
+    assert done.returncode == 0, done.stdout + done.stderr[-3000:]
+    assert "3 frames written, 0 already done, 0 failed" in done.stdout
+    assert "Ray: " in done.stdout and "s to start" in done.stdout
+    for stem in FRAMES:
+        for suffix in ("_depth.npy", "_confidence.npy"):
+            http, ray = (np.load(tmp_path / side / f"{stem}{suffix}") for side in ("http", "batch"))
+            np.testing.assert_allclose(ray, http, atol=1e-5, err_msg=stem + suffix)
+        for suffix in ("_depth.png", "_preview.png", ".ply"):
+            assert (tmp_path / "batch" / f"{stem}{suffix}").is_file(), stem + suffix
+    again = batch(folder, tmp_path / "batch", model)
+    assert again.returncode == 0 and "0 frames written, 3 already done, 0 failed" in again.stdout
+    assert "Ray: " not in again.stdout  # nothing to do: Ray is not started
+
+
+def test_batch_refuses_what_does_not_fit(tmp_path: Path, exported_models) -> None:
+    folder = small_folder(tmp_path / "room")
+    command = [sys.executable, "-m", "mvs2d_batch.cli", str(folder), "--out", str(tmp_path / "o")]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "give --pose-convention" in done.stderr
