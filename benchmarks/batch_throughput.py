@@ -1,10 +1,11 @@
 """``mvs2d-batch`` (Ray Data, local) against a plain in-process loop over the same frames.
 
-    python benchmarks/batch_throughput.py [--frames 20] [--size 480x640]
+    python benchmarks/batch_throughput.py [--frames 20] [--copies 1] [--size 480x640]
 
-A rendered scan sequence (``model_export.data.sequences``) written as a ScanNet-style folder;
-then, side by side in one run: a loop that reads each frame's views, runs one ``DepthEngine``
-(auto path, 2 threads) and writes the scan's files; and ``mvs2d-batch`` with one replica of 2
+A rendered scan sequence (``model_export.data.sequences``) written as a ScanNet-style folder
+(``--copies`` K: K such folders, K x frames in all, to see Ray's fixed cost amortised); then,
+side by side in one run: a loop that reads each frame's views, runs one ``DepthEngine`` (auto
+path, 2 threads) and writes the scan's files; and ``mvs2d-batch`` with one replica of 2
 threads. Prints the CPU, frames/s of each, their ratio, and Ray's own overhead (start-up and
 the time to the first frame). Not part of CI.
 """
@@ -33,9 +34,9 @@ from mvs2d_batch.run import DepthActor  # noqa: E402
 from service.settings import BUNDLED_MODEL  # noqa: E402
 
 
-def loop(folder: Path, out: Path) -> float:
+def loop(folders: list[Path], out: Path) -> float:
     """Seconds for the in-process loop over every frame (the engine loaded beforehand)."""
-    todo = plan([folder], out, "camera_to_world", None, None, 2)
+    todo = plan(folders, out, "camera_to_world", None, None, 2)
     actor = DepthActor(str(BUNDLED_MODEL), 2, "auto", "auto", 0.0)
     started = time.perf_counter()
     for row in todo.rows:
@@ -50,40 +51,38 @@ def _as_batch(row: dict) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--frames", type=int, default=20)
+    parser.add_argument("--copies", type=int, default=1)
     parser.add_argument("--size", default="480x640")
     args = parser.parse_args()
     print(f"CPU: {cpu_model()}")
     size = tuple(int(v) for v in args.size.split("x"))
     with tempfile.TemporaryDirectory() as work:
-        folder = Path(work) / "room"
-        write_folder(folder, render_sequence(TEST_SEED_BASE + 7008, args.frames, size))
-        assert cv2.imread(str(folder / "rgb" / "000000.jpg")) is not None
-        loop_seconds = loop(folder, Path(work) / "loop")
-        command = [
-            sys.executable,
-            "-m",
-            "mvs2d_batch.cli",
-            str(folder),
-            "--out",
-            str(Path(work) / "ray"),
-        ]
+        sequence = render_sequence(TEST_SEED_BASE + 7008, args.frames, size)
+        folders = [Path(work) / f"room{i}" for i in range(args.copies)]
+        for folder in folders:
+            write_folder(folder, sequence)
+        assert cv2.imread(str(folders[0] / "rgb" / "000000.jpg")) is not None
+        loop_seconds = loop(folders, Path(work) / "loop")
+        command = [sys.executable, "-m", "mvs2d_batch.cli", *map(str, folders)]
+        command += ["--out", str(Path(work) / "ray")]
         command += ["--pose-convention", "camera_to_world", "--replicas", "1", "--threads", "2"]
         started = time.perf_counter()
         done = subprocess.run(command, capture_output=True, text=True, check=True)
         batch_seconds = time.perf_counter() - started
     ray_line = next(line for line in done.stdout.splitlines() if line.startswith("Ray: "))
     to_start, to_first = (float(v) for v in re.findall(r"([0-9.]+) s to", ray_line))
+    frames = args.frames * args.copies
     print(
-        f"loop:        {args.frames / loop_seconds:.2f} frames/s ({loop_seconds:.1f} s, engine loaded before)"
+        f"loop:        {frames / loop_seconds:.2f} frames/s ({loop_seconds:.1f} s, engine loaded before)"
     )
     print(
-        f"mvs2d-batch: {args.frames / batch_seconds:.2f} frames/s ({batch_seconds:.1f} s, whole command)"
+        f"mvs2d-batch: {frames / batch_seconds:.2f} frames/s ({batch_seconds:.1f} s, whole command)"
     )
     print(f"ratio batch/loop: {loop_seconds / batch_seconds:.2f}; {ray_line}")
-    steady = (args.frames - 1) / (batch_seconds - to_start - to_first)  # after the first frame
+    steady = (frames - 1) / (batch_seconds - to_start - to_first)  # after the first frame
     print(
         f"after Ray's start-up and the first frame (engine load): {steady:.2f} frames/s, "
-        f"{steady * loop_seconds / args.frames:.2f}x the loop"
+        f"{steady * loop_seconds / frames:.2f}x the loop; {frames} frames"
     )
 
 

@@ -2,6 +2,7 @@
 scan's files, written atomically by the actors."""
 
 import json
+import math
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -14,6 +15,10 @@ from service.engine import DepthEngine, DepthQuery, EngineOptions
 from service.images import decode_image
 
 MAX_PIXELS = 50_000_000
+FRAMES_PER_BLOCK = 10
+"""Frames per Ray block: a block is one task and reports when it is whole (one frame per block
+cost 0.43x of a plain loop's rate in task overhead; results, and the progress bar, move by
+blocks)."""
 
 
 class DepthActor:
@@ -87,7 +92,8 @@ def run(
     """Each frame's result row as the pool finishes it (Ray must be initialised)."""
     import ray.data
 
-    dataset = ray.data.from_items(rows, override_num_blocks=max(1, min(len(rows), 2 * replicas)))
+    blocks = min(len(rows), max(2 * replicas, math.ceil(len(rows) / FRAMES_PER_BLOCK)))
+    dataset = ray.data.from_items(rows, override_num_blocks=max(1, blocks))
     results = dataset.map_batches(
         DepthActor,
         fn_constructor_kwargs={
