@@ -13,8 +13,10 @@ from mvs2d_client import scan_outputs
 from mvs2d_client.scene import Frame
 from service.engine import DepthEngine, DepthQuery, EngineOptions
 from service.images import decode_image
+from service.settings import Settings
 
-MAX_PIXELS = 50_000_000
+MAX_PIXELS = Settings.model_fields["max_pixels"].default
+"""Per image, as the service refuses larger ones."""
 FRAMES_PER_BLOCK = 10
 """Frames per Ray block: a block is one task and reports when it is whole (one frame per block
 cost 0.43x of a plain loop's rate in task overhead; results, and the progress bar, move by
