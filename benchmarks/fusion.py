@@ -2,7 +2,7 @@
 geometry, on rendered scan sequences and on the real ScanNet frames; and fusion's memory over
 a long sequence.
 
-    python benchmarks/fusion.py [--frames 20] [--seeds 7,8,11] [--size 480x640]
+    python benchmarks/fusion.py [--frames 20] [--seeds 7007,7008] [--size 480x640]
 
 Each rendered sequence (``model_export.data.sequences``: a camera panning along a room) is
 scanned by ``mvs2d-client scan`` against a live server on the bundled model, then:

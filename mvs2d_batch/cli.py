@@ -13,8 +13,7 @@ from tqdm import tqdm
 from mvs2d_batch.plan import plan
 from mvs2d_batch.run import run
 from mvs2d_client.scale import parse_unit_scale
-from mvs2d_client.scene import POSE_CONVENTIONS
-from mvs2d_client.usage import UsageError
+from mvs2d_client.scene import AXES, POSE_CONVENTIONS
 from mvs2d_contract.runtime import PRECISIONS, PROVIDERS
 from service.settings import BUNDLED_MODEL
 
@@ -28,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--out", type=Path, required=True, help="OUT (one folder) or OUT/<name> (several)"
     )
     parser.add_argument("--pose-convention", choices=POSE_CONVENTIONS)
+    parser.add_argument("--axes", default="opencv", choices=AXES, help="camera axes of the poses")
     parser.add_argument(
         "--unit-scale", type=parse_unit_scale, help="metres per pose unit, or auto (COLMAP)"
     )
@@ -57,8 +57,9 @@ def main(argv: list[str] | None = None) -> int:
             args.unit_scale,
             args.images,
             args.references,
+            args.axes,
         )
-    except (UsageError, ValueError, OSError) as err:
+    except (ValueError, OSError) as err:  # UsageError is a ValueError
         print(f"mvs2d-batch: {err}", file=sys.stderr)
         return 2
     started = time.perf_counter()

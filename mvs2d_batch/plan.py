@@ -32,6 +32,7 @@ def plan(
     unit_scale: float | str | None,
     images: Path | None,
     references: int,
+    axes: str = "opencv",
 ) -> Plan:
     """The frames of ``folders`` not yet done in their output folders."""
     rows, skipped, failed = [], 0, []
@@ -67,6 +68,7 @@ def plan(
                         }
                     ),
                     "pose_convention": scene.pose_convention,
+                    "axes": axes,
                     "unit_scale": unit,
                 }
             )

@@ -62,7 +62,7 @@ class DepthActor:
             intrinsics,
             poses,
             row["pose_convention"],
-            "opencv",
+            row["axes"],
             float(row["unit_scale"]),
         )
         maps = self.engine.estimate(query)
