@@ -33,6 +33,7 @@ def project_to_references(
     depths: np.ndarray,
     source_size: tuple[int, int],
     reference_size: tuple[int, int],
+    grid_dtype: type = np.float64,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Normalised sample positions of source pixels, lifted to ``depths``, in every reference view.
 
@@ -43,8 +44,9 @@ def project_to_references(
         depths: [B, D, h, w] z-depths per source pixel, or [1, D, 1, 1] hypotheses for all.
         source_size: (h, w) of the source map.
         reference_size: (h', w') of the reference maps.
+        grid_dtype: the grid's dtype (the maths is float64 either way).
     Returns:
-        grid [B, N, D, h, w, 2] float64 (x, y in [-1, 1] inside, 2 on an axis outside) and
+        grid [B, N, D, h, w, 2] (x, y in [-1, 1] inside, 2 on an axis outside) and
         outside [B, N, D, h, w] bool.
     """
     height, width = source_size
@@ -57,35 +59,58 @@ def project_to_references(
     grid_y, grid_x = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
     pixels = np.stack([grid_x.ravel(), grid_y.ravel(), np.ones(height * width)]).astype(np.float64)
 
-    rotation, translation = transform[..., :3, :3], transform[..., :3, 3:4]
+    rotation, translation = transform[..., :3, :3], transform[..., :3, 3]
     rays = k_references @ rotation @ np.linalg.inv(k_source)[:, None] @ pixels  # [B, N, 3, hw]
-    offset = k_references @ translation  # [B, N, 3, 1]
-    depth = depths.reshape(depths.shape[0], 1, depths.shape[1], -1)  # [B|1, 1, D, hw|1]
-    num_depths = depth.shape[2]
-
-    def coordinate(axis: int) -> np.ndarray:
-        """Row ``axis`` of the points K_ref (R K_src^-1 p d + t): [B, N, D, hw] float64."""
-        value = rays[:, :, axis, None] * depth
-        value += offset[:, :, axis, None]
-        return value
-
-    z = coordinate(2)
-    outside = z <= 0
-    z[np.abs(z) < MIN_ABS_Z] = MIN_ABS_Z
-    grid = np.empty((batch, views, num_depths, height * width, 2), dtype=np.float64)
-    for axis, size in ((0, ref_width), (1, ref_height)):
-        normalised = coordinate(axis)
-        normalised /= z
-        normalised /= (size - 1) / 2
-        normalised -= 1
-        off_image = np.abs(normalised) > 1
-        normalised[off_image] = 2.0
-        outside |= off_image
-        grid[..., axis] = normalised
+    offsets = (k_references @ translation[..., None])[..., 0]  # [B, N, 3]
+    depth = depths.reshape(depths.shape[0], depths.shape[1], -1)  # [B|1, D, hw|1]
+    num_depths = depth.shape[1]
+    grid = np.empty((batch, views, num_depths, height * width, 2), dtype=grid_dtype)
+    outside = np.empty((batch, views, num_depths, height * width), dtype=bool)
+    for b in range(batch):  # one reference at a time: its [D, hw] buffers stay in the cache
+        for view in range(views):
+            _project_view(
+                rays[b, view],
+                offsets[b, view],
+                depth[min(b, depth.shape[0] - 1)],
+                (ref_width, ref_height),
+                grid[b, view],
+                outside[b, view],
+            )
     return (
         grid.reshape(batch, views, num_depths, height, width, 2),
         outside.reshape(batch, views, num_depths, height, width),
     )
+
+
+def _project_view(
+    rays: np.ndarray,
+    offset: np.ndarray,
+    depth: np.ndarray,
+    size: tuple[int, int],
+    grid: np.ndarray,
+    outside: np.ndarray,
+) -> None:
+    """Fill one reference's ``grid`` [D, hw, 2] and ``outside`` [D, hw] from its ``rays``
+    [3, hw] (K_ref R K_src^-1 p), ``offset`` [3] (K_ref t) and ``depth`` [D, hw|1]; ``size`` is
+    the reference map's (w', h'). A point's row ``axis`` is rays[axis] d + offset[axis]."""
+    z = rays[2] * depth
+    z += offset[2]
+    np.less_equal(z, 0, out=outside)
+    magnitude = np.abs(z)
+    np.copyto(z, MIN_ABS_Z, where=magnitude < MIN_ABS_Z)
+    off_image = np.empty_like(outside)
+    value = np.empty_like(z)
+    for axis, extent in enumerate(size):
+        np.multiply(rays[axis], depth, out=value)
+        value += offset[axis]
+        value /= z
+        value /= (extent - 1) / 2
+        value -= 1
+        np.abs(value, out=magnitude)
+        np.greater(magnitude, 1, out=off_image)
+        np.copyto(value, 2.0, where=off_image)
+        outside |= off_image
+        grid[..., axis] = value
 
 
 def epipolar_sampling(
@@ -111,5 +136,6 @@ def epipolar_sampling(
     size = (image_size[0] // stride, image_size[1] // stride)
     k = intrinsics_at_stride(intrinsics, stride)
     d = np.asarray(hypotheses, dtype=np.float64).reshape(1, -1, 1, 1)
-    grid, outside = project_to_references(k[:, 0], k[:, 1:], ref_from_source, d, size, size)
-    return grid.astype(np.float32), outside
+    return project_to_references(
+        k[:, 0], k[:, 1:], ref_from_source, d, size, size, grid_dtype=np.float32
+    )

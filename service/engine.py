@@ -26,6 +26,7 @@ from mvs2d_contract import (
     InputError,
     as_per_view_intrinsics,
     ref_from_source,
+    scale_intrinsics,
     to_world_to_camera,
     validate_intrinsics,
 )
@@ -39,11 +40,11 @@ from mvs2d_contract.onnx_io import (
 from mvs2d_contract.poses import Axes, PoseConvention
 from mvs2d_contract.runtime import PathChoice, choose_path, create_session, session_options
 from service.preprocess import (
-    as_float_rgb,
     check_working_resolution,
+    checked_image,
     default_working_resolution,
     resize_output,
-    resize_view,
+    write_view,
 )
 
 GRAPH_OPTIMIZATION = {
@@ -203,8 +204,8 @@ class DepthEngine:
             raise InputError(
                 "references", f"{len(references)} given; at most {self.options.max_references}"
             )
-        images = [as_float_rgb(source, "source", None)]
-        images += [as_float_rgb(r, "references", i) for i, r in enumerate(references)]
+        images = [checked_image(source, "source", None)]
+        images += [checked_image(r, "references", i) for i, r in enumerate(references)]
         views = len(images)
         k = as_per_view_intrinsics(query.intrinsics, views)
         validate_intrinsics(k)
@@ -221,22 +222,27 @@ class DepthEngine:
             check_working_resolution(query.working_resolution)
             if query.working_resolution is not None
             else default_working_resolution(
-                images[0].shape[:2], int(np.prod(self.metadata.training_resolution))
+                images[0][0].shape[:2], int(np.prod(self.metadata.training_resolution))
             )
         )
-        resized = [resize_view(image, kv, size) for image, kv in zip(images, k, strict=True)]
-        stacked = np.stack([r[0] for r in resized])
+        stacked = np.empty((views, 3, *size), dtype=np.float32)
+        for (image, white), out in zip(images, stacked, strict=True):
+            write_view(image, white, out)
+        k_resized = [
+            scale_intrinsics(kv, image.shape[:2], size)
+            for (image, _), kv in zip(images, k, strict=True)
+        ]
         images_done = time.perf_counter()
         feed = graph_feed(
             self.metadata,
             stacked[None, 0],
             stacked[None, 1:],
-            np.stack([r[1] for r in resized])[None],
+            np.stack(k_resized)[None],
             ref_from_source(world_to_camera)[None],
         )
         return PreparedInput(
             feed=feed,
-            source_size=images[0].shape[:2],
+            source_size=images[0][0].shape[:2],
             working_resolution=size,
             depth_scale=1.0 / (per_metre * query.unit_scale),
             timings={

@@ -1,13 +1,14 @@
 """Images and cameras in, network inputs at the working resolution out (numpy + OpenCV).
 
 Every view is resized to the working resolution (area filter when shrinking, bilinear when
-enlarging) and its own intrinsics are scaled per axis (row 0 by W'/w, row 1 by H'/h).
+enlarging) and its own intrinsics are scaled per axis (row 0 by W'/w, row 1 by H'/h:
+``mvs2d_contract.scale_intrinsics``).
 """
 
 import cv2
 import numpy as np
 
-from mvs2d_contract import InputError, scale_intrinsics
+from mvs2d_contract import InputError
 from mvs2d_contract.onnx_io import SIZE_MULTIPLE
 
 MIN_SIDE = 64
@@ -15,16 +16,15 @@ MIN_SIDE = 64
 MAX_SIDE = 2048
 
 
-def as_float_rgb(image: np.ndarray, field: str, view: int | None) -> np.ndarray:
-    """An image as float32 RGB [h, w, 3] in [0, 1].
+PIXEL_RANGES = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}
+"""Integer pixel types and the value that stands for 1.0; float images are already in [0, 1]."""
 
-    Accepts [h, w] (grey) or [h, w, 3] (RGB) arrays of uint8 (/255), uint16 (/65535) or
-    float32/float64 already in [0, 1].
-    """
+
+def checked_image(image: np.ndarray, field: str, view: int | None) -> tuple[np.ndarray, float]:
+    """One caller's image, validated: the [h, w, 3] RGB or [h, w] grey array as given, and the
+    value that stands for 1.0 in it (255 for uint8, 65535 for uint16, 1 for float in [0, 1])."""
     array = np.asarray(image)
-    if array.ndim == 2:
-        array = np.repeat(array[..., None], 3, axis=2)
-    if array.ndim != 3 or array.shape[2] != 3:
+    if array.ndim not in (2, 3) or (array.ndim == 3 and array.shape[2] != 3):
         raise InputError(
             field,
             f"expected an [h, w, 3] RGB or [h, w] grey image, got shape {list(array.shape)}",
@@ -32,17 +32,35 @@ def as_float_rgb(image: np.ndarray, field: str, view: int | None) -> np.ndarray:
         )
     if array.shape[0] < 1 or array.shape[1] < 1:
         raise InputError(field, "image is empty", view)
-    if array.dtype == np.uint8:
-        return array.astype(np.float32) / 255.0
-    if array.dtype == np.uint16:
-        return array.astype(np.float32) / 65535.0
+    if array.dtype in PIXEL_RANGES:
+        return array, PIXEL_RANGES[array.dtype]
     if array.dtype in (np.float32, np.float64):
         if not np.all(np.isfinite(array)) or array.min() < 0 or array.max() > 1:
             raise InputError(field, "float images must hold finite values in [0, 1]", view)
-        return array.astype(np.float32)
+        return array, 1.0
     raise InputError(
         field, f"unsupported pixel type {array.dtype} (want uint8, uint16 or float)", view
     )
+
+
+def write_view(image: np.ndarray, white: float, out: np.ndarray) -> None:
+    """Write one checked image into ``out`` [3, H, W] float32, in [0, 1] (its values / ``white``),
+    resized to H x W (area filter when shrinking, bilinear when enlarging; grey fills all three
+    channels). Channel by channel: each plane is converted and resized once, without an
+    interleaved float copy."""
+    height, width = out.shape[1:]
+    planes = [image] if image.ndim == 2 else cv2.split(np.ascontiguousarray(image))
+    same_size = image.shape[:2] == (height, width)
+    shrinking = height * width < image.shape[0] * image.shape[1]
+    interpolation = cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
+    for channel, plane in enumerate(planes):
+        if same_size:
+            np.divide(plane, np.float32(white), out=out[channel], dtype=np.float32)
+            continue
+        values = np.divide(plane, np.float32(white), dtype=np.float32)
+        cv2.resize(values, (width, height), dst=out[channel], interpolation=interpolation)
+    if len(planes) == 1:
+        out[1:] = out[0]
 
 
 def default_working_resolution(source_size: tuple[int, int], pixel_budget: int) -> tuple[int, int]:
@@ -72,19 +90,6 @@ def check_working_resolution(size: tuple[int, int] | list[int]) -> tuple[int, in
                 f"{name} {v} must be a multiple of {SIZE_MULTIPLE} in [{MIN_SIDE}, {MAX_SIDE}]",
             )
     return int(values[0]), int(values[1])
-
-
-def resize_view(
-    image: np.ndarray, intrinsics: np.ndarray, size: tuple[int, int]
-) -> tuple[np.ndarray, np.ndarray]:
-    """Resize one float RGB view [h, w, 3] to ``size`` (H, W); returns ([3, H, W], K at H x W)."""
-    height, width = size
-    shrinking = height * width < image.shape[0] * image.shape[1]
-    resized = cv2.resize(
-        image, (width, height), interpolation=cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
-    )
-    k = scale_intrinsics(intrinsics, image.shape[:2], size)
-    return np.ascontiguousarray(resized.transpose(2, 0, 1)), k
 
 
 def resize_output(values: np.ndarray, size: tuple[int, int], interpolation: str) -> np.ndarray:
