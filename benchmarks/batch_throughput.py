@@ -4,10 +4,11 @@
 
 A rendered scan sequence (``model_export.data.sequences``) written as a ScanNet-style folder
 (``--copies`` K: K such folders, K x frames in all, to see Ray's fixed cost amortised); then,
-side by side in one run: a loop that reads each frame's views, runs one ``DepthEngine`` (auto
-path, 2 threads) and writes the scan's files; and ``mvs2d-batch`` with one replica of 2
-threads. Prints the CPU, frames/s of each, their ratio, and Ray's own overhead (start-up and
-the time to the first frame). Not part of CI.
+side by side in one run: a plain loop that reads each frame's views, runs one ``DepthEngine``
+(auto path, 2 threads) and writes the scan's files, one step after the other; and
+``mvs2d-batch`` with one replica of 2 threads (whose actor overlaps the steps). Prints the
+CPU, frames/s of each, their ratio, and Ray's own overhead (start-up and the time to the first
+frame). Not part of CI.
 """
 
 import argparse
@@ -19,7 +20,6 @@ import time
 from pathlib import Path
 
 import cv2
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]
@@ -30,22 +30,21 @@ from model_export.data.sequences import render_sequence  # noqa: E402
 from model_export.data.synthetic import TEST_SEED_BASE  # noqa: E402
 from model_export.validation import cpu_model  # noqa: E402
 from mvs2d_batch.plan import plan  # noqa: E402
-from mvs2d_batch.run import DepthActor  # noqa: E402
+from mvs2d_batch.run import read_frame, write_frame  # noqa: E402
+from service.engine import DepthEngine, EngineOptions  # noqa: E402
 from service.settings import BUNDLED_MODEL  # noqa: E402
 
 
 def loop(folders: list[Path], out: Path) -> float:
-    """Seconds for the in-process loop over every frame (the engine loaded beforehand)."""
+    """Seconds for a plain in-process loop over every frame: read, estimate, write, one after
+    the other (the engine loaded beforehand)."""
     todo = plan(folders, out, "camera_to_world", None, None, 2)
-    actor = DepthActor(str(BUNDLED_MODEL), 2, "auto", "auto", 0.0)
+    engine = DepthEngine(BUNDLED_MODEL, EngineOptions(intra_op_threads=2))
     started = time.perf_counter()
     for row in todo.rows:
-        actor(_as_batch(row))
+        job = read_frame(row)
+        write_frame(job, engine.estimate(job.query), 0.0)
     return time.perf_counter() - started
-
-
-def _as_batch(row: dict) -> dict:
-    return {key: np.array([value], dtype=object) for key, value in row.items()}
 
 
 def main() -> None:

@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
         ray.shutdown()
         print(
             f"Ray: {initialised - started:.1f} s to start, {(first or initialised) - initialised:.1f} s to the "
-            f"first frame; the engines worked {engine_seconds:.1f} s"
+            f"first frame; inference took {engine_seconds:.1f} s in the engines"
         )
     elapsed = time.perf_counter() - started
     print(

@@ -5,13 +5,15 @@ import json
 import math
 import time
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from mvs2d_client import scan_outputs
 from mvs2d_client.scene import Frame
-from service.engine import DepthEngine, DepthQuery, EngineOptions
+from service.engine import DepthEngine, DepthMaps, DepthQuery, EngineOptions
 from service.images import decode_image
 from service.settings import Settings
 
@@ -23,9 +25,51 @@ cost 0.43x of a plain loop's rate in task overhead; results, and the progress ba
 blocks)."""
 
 
+@dataclass
+class FrameJob:
+    """One plan row made ready for the engine: its query, its frame and where it goes."""
+
+    query: DepthQuery
+    frame: Frame
+    out: Path
+    unit_scale: float
+
+
+def read_frame(row: dict) -> FrameJob:
+    """Decode a plan row's views (source first) into an engine query."""
+    views = json.loads(row["views"])
+    paths = views["images"]
+    images = [
+        decode_image(Path(p).read_bytes(), "image", i, MAX_PIXELS)[0] for i, p in enumerate(paths)
+    ]
+    intrinsics = np.asarray(views["intrinsics"], float)
+    poses = np.asarray(views["poses"], float)
+    unit_scale = float(row["unit_scale"])
+    query = DepthQuery(
+        images[0],
+        images[1:],
+        intrinsics,
+        poses,
+        row["pose_convention"],
+        row["axes"],
+        unit_scale,
+    )
+    frame = Frame(row["name"], Path(paths[0]), intrinsics[0], poses[0])
+    return FrameJob(query, frame, Path(row["out"]), unit_scale)
+
+
+def write_frame(job: FrameJob, maps: DepthMaps, min_confidence: float) -> None:
+    """The frame's files, as ``mvs2d-client scan`` writes them."""
+    scan_outputs.write_frame(job.out, job.frame, maps, min_confidence, job.unit_scale)
+
+
 class DepthActor:
     """One engine per actor; called with a batch of plan rows (Ray's column dict), writes each
-    frame's files and answers its name, error ('' when none) and seconds."""
+    frame's files and answers its name, error ('' when none) and engine seconds.
+
+    Within a batch the steps overlap: one thread decodes the frames ahead and another writes
+    the finished ones while the engine runs the next (decoding and writing are single-threaded,
+    and at the default working resolution they take longer than the inference)."""
 
     def __init__(
         self, model: str, threads: int, provider: str, precision: str, min_confidence: float
@@ -33,43 +77,41 @@ class DepthActor:
         options = EngineOptions(intra_op_threads=threads, provider=provider, precision=precision)
         self.engine = DepthEngine(Path(model), options)
         self.min_confidence = min_confidence
+        self.reader = ThreadPoolExecutor(1, thread_name_prefix="read")
+        self.writer = ThreadPoolExecutor(1, thread_name_prefix="write")
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, list]:
-        names, errors, seconds = [], [], []
-        for row in _rows(batch):
+        rows = list(_rows(batch))
+        reads = [self.reader.submit(read_frame, row) for row in rows]
+        errors: list[str | Future] = []
+        seconds = []
+        for read in reads:
             started = time.perf_counter()
             try:
-                self._one(row)
-                errors.append("")
+                job = read.result()
+                started = time.perf_counter()
+                maps = self.engine.estimate(job.query)
             except (ValueError, OSError) as err:  # InputError is a ValueError
                 errors.append(str(err))
-            names.append(f"{Path(row['out']).name}/{row['name']}")
+            else:
+                errors.append(self.writer.submit(write_frame, job, maps, self.min_confidence))
             seconds.append(time.perf_counter() - started)
-        return {"name": names, "error": errors, "seconds": seconds}
+        return {
+            "name": [f"{Path(row['out']).name}/{row['name']}" for row in rows],
+            "error": [_written(error) for error in errors],
+            "seconds": seconds,
+        }
 
-    def _one(self, row: dict) -> None:
-        views = json.loads(row["views"])
-        paths = views["images"]
-        images = [
-            decode_image(Path(p).read_bytes(), "image", i, MAX_PIXELS)[0]
-            for i, p in enumerate(paths)
-        ]
-        intrinsics = np.asarray(views["intrinsics"], float)
-        poses = np.asarray(views["poses"], float)
-        query = DepthQuery(
-            images[0],
-            images[1:],
-            intrinsics,
-            poses,
-            row["pose_convention"],
-            row["axes"],
-            float(row["unit_scale"]),
-        )
-        maps = self.engine.estimate(query)
-        frame = Frame(row["name"], Path(paths[0]), intrinsics[0], poses[0])
-        scan_outputs.write_frame(
-            Path(row["out"]), frame, maps, self.min_confidence, float(row["unit_scale"])
-        )
+
+def _written(write: str | Future) -> str:
+    """'' once a frame's files are written, else why they are not."""
+    if isinstance(write, str):
+        return write
+    try:
+        write.result()
+    except (ValueError, OSError) as err:
+        return str(err)
+    return ""
 
 
 def _rows(batch: dict[str, np.ndarray]) -> Iterator[dict]:
@@ -105,7 +147,7 @@ def run(
             "precision": precision,
             "min_confidence": min_confidence,
         },
-        batch_size=1,
+        batch_size=FRAMES_PER_BLOCK,
         concurrency=replicas,
         num_cpus=threads,
     )

@@ -12,7 +12,11 @@ def back_project(k: np.ndarray, u: np.ndarray, v: np.ndarray, depth: np.ndarray)
     fx, fy, cx, cy, skew = k[0, 0], k[1, 1], k[0, 2], k[1, 2], k[0, 1]
     y = (v - cy) / fy
     x = (u - cx - skew * y) / fx
-    return np.stack([x * depth, y * depth, np.asarray(depth, np.float64)], axis=1)
+    points = np.empty((len(y), 3))
+    points[:, 2] = depth
+    np.multiply(x, points[:, 2], out=points[:, 0])
+    np.multiply(y, points[:, 2], out=points[:, 1])
+    return points
 
 
 def project(k: np.ndarray, camera: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -33,20 +33,35 @@ def write_npy(path: str | Path, values: np.ndarray) -> None:
     _atomic_write(Path(path), buffer.getvalue())
 
 
+RAMP_STOPS = np.array([[253, 231, 37], [94, 201, 98], [33, 145, 140], [59, 82, 139], [68, 1, 84]])
+"""The preview's colour ramp, near (yellow) to far (dark blue), at equal steps."""
+RAMP_LEVELS = 1024
+
+
+def _ramp() -> np.ndarray:
+    """[RAMP_LEVELS, 3] uint8: the stops interpolated linearly."""
+    position = np.linspace(0, len(RAMP_STOPS) - 1, RAMP_LEVELS)
+    return np.stack(
+        [np.interp(position, np.arange(len(RAMP_STOPS)), RAMP_STOPS[:, c]) for c in range(3)],
+        axis=1,
+    ).astype(np.uint8)
+
+
+RAMP = _ramp()
+
+
 def colourise(depth: np.ndarray, low: float | None = None, high: float | None = None) -> np.ndarray:
-    """[h, w, 3] uint8 preview: near = yellow, far = dark blue (a perceptual-ish ramp)."""
-    finite = depth[np.isfinite(depth) & (depth > 0)]
-    low = float(np.percentile(finite, 2)) if low is None and finite.size else (low or 0.0)
-    high = float(np.percentile(finite, 98)) if high is None and finite.size else (high or 1.0)
-    t = np.clip((depth - low) / max(high - low, 1e-6), 0, 1)
-    stops = np.array(
-        [[253, 231, 37], [94, 201, 98], [33, 145, 140], [59, 82, 139], [68, 1, 84]], float
-    )
-    position = t * (len(stops) - 1)
-    lower = np.floor(position).astype(int).clip(0, len(stops) - 2)
-    fraction = (position - lower)[..., None]
-    rgb = stops[lower] * (1 - fraction) + stops[lower + 1] * fraction
-    return np.where(np.isfinite(depth)[..., None] & (depth > 0)[..., None], rgb, 0).astype(np.uint8)
+    """[h, w, 3] uint8 preview of [h, w] ``depth``: ``low`` (default: the 2nd percentile) is
+    yellow, ``high`` (the 98th) dark blue; no depth (<= 0, NaN) is black."""
+    valid = np.isfinite(depth) & (depth > 0)
+    finite = depth[valid]
+    auto_low, auto_high = np.percentile(finite, [2, 98]) if finite.size else (0.0, 1.0)
+    low = float(auto_low if low is None else low)
+    high = float(auto_high if high is None else high)
+    t = (np.where(valid, depth, low) - low) * ((RAMP_LEVELS - 1) / max(high - low, 1e-6))
+    rgb = RAMP[np.clip(t, 0, RAMP_LEVELS - 1).astype(np.intp)]
+    rgb[~valid] = 0
+    return rgb
 
 
 def write_preview_png(path: str | Path, depth: np.ndarray) -> None:
@@ -63,12 +78,11 @@ def write_ply(
 ) -> int:
     """Binary PLY of the source frame back-projected in its camera frame (OpenCV axes);
     points with depth <= 0 or confidence below ``min_confidence`` are left out. Returns the count."""
-    height, width = depth.shape
-    v, u = np.mgrid[0:height, 0:width]
     keep = np.isfinite(depth) & (depth > 0)
     if confidence is not None:
         keep &= confidence >= min_confidence
-    points = back_project(np.asarray(intrinsics, np.float64), u[keep], v[keep], depth[keep])
+    v, u = np.nonzero(keep)
+    points = back_project(np.asarray(intrinsics, np.float64), u, v, depth[keep])
     rgb = colours[keep] if colours is not None else np.broadcast_to(GREY, (len(points), 3))
     with PlyWriter(path) as ply:
         ply.add(points, rgb)
