@@ -87,6 +87,8 @@ def main(argv: list[str] | None = None) -> int:
             ):
                 first = first or time.perf_counter()
                 engine_seconds += result["seconds"]
+                if result["warnings"]:
+                    progress.write(f"mvs2d-batch: {result['name']}: {result['warnings']}")
                 if result["error"]:
                     failed.append(f"{result['name']}: {result['error']}")
                 else:

@@ -33,15 +33,20 @@ class FrameJob:
     frame: Frame
     out: Path
     unit_scale: float
+    warnings: list[str]
+    """What decoding said of the images (each line names its file)."""
 
 
 def read_frame(row: dict) -> FrameJob:
-    """Decode a plan row's views (source first) into an engine query."""
+    """Decode a plan row's views (source first) into an engine query; a bad image raises an
+    ``InputError`` that names its file."""
     views = json.loads(row["views"])
     paths = views["images"]
-    images = [
-        decode_image(Path(p).read_bytes(), "image", i, MAX_PIXELS)[0] for i, p in enumerate(paths)
-    ]
+    images, warnings = [], []
+    for path in paths:
+        image, said = decode_image(Path(path).read_bytes(), path, None, MAX_PIXELS)
+        images.append(image)
+        warnings += said
     intrinsics = np.asarray(views["intrinsics"], float)
     poses = np.asarray(views["poses"], float)
     unit_scale = float(row["unit_scale"])
@@ -55,7 +60,7 @@ def read_frame(row: dict) -> FrameJob:
         unit_scale,
     )
     frame = Frame(row["name"], Path(paths[0]), intrinsics[0], poses[0])
-    return FrameJob(query, frame, Path(row["out"]), unit_scale)
+    return FrameJob(query, frame, Path(row["out"]), unit_scale, warnings)
 
 
 def write_frame(job: FrameJob, maps: DepthMaps, min_confidence: float) -> None:
@@ -65,7 +70,8 @@ def write_frame(job: FrameJob, maps: DepthMaps, min_confidence: float) -> None:
 
 class DepthActor:
     """One engine per actor; called with a batch of plan rows (Ray's column dict), writes each
-    frame's files and answers its name, error ('' when none) and engine seconds.
+    frame's files and answers its name, error ('' when none), warnings ('; '-joined, '' when
+    none) and engine seconds.
 
     Within a batch the steps overlap: one thread decodes the frames ahead and another writes
     the finished ones while the engine runs the next (decoding and writing are single-threaded,
@@ -83,24 +89,28 @@ class DepthActor:
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, list]:
         rows = list(_rows(batch))
         reads = [self.reader.submit(read_frame, row) for row in rows]
-        errors: list[str | Future] = []
-        seconds = []
-        for read in reads:
-            started = time.perf_counter()
-            try:
-                job = read.result()
-                started = time.perf_counter()
-                maps = self.engine.estimate(job.query)
-            except (ValueError, OSError) as err:  # InputError is a ValueError
-                errors.append(str(err))
-            else:
-                errors.append(self.writer.submit(write_frame, job, maps, self.min_confidence))
-            seconds.append(time.perf_counter() - started)
+        answers = [self._estimate(read) for read in reads]
         return {
             "name": [f"{Path(row['out']).name}/{row['name']}" for row in rows],
-            "error": [_written(error) for error in errors],
-            "seconds": seconds,
+            "error": [_written(error) for error, _, _ in answers],
+            "warnings": [warnings for _, warnings, _ in answers],
+            "seconds": [seconds for _, _, seconds in answers],
         }
+
+    def _estimate(self, read: Future) -> tuple[str | Future, str, float]:
+        """One frame: its error or its write in flight, its warnings, its engine seconds."""
+        try:
+            job = read.result()
+        except (ValueError, OSError) as err:  # InputError is a ValueError
+            return str(err), "", 0.0
+        warnings = "; ".join(job.warnings)
+        started = time.perf_counter()
+        try:
+            maps = self.engine.estimate(job.query)
+        except ValueError as err:
+            return str(err), warnings, time.perf_counter() - started
+        write = self.writer.submit(write_frame, job, maps, self.min_confidence)
+        return write, warnings, time.perf_counter() - started
 
 
 def _written(write: str | Future) -> str:

@@ -66,3 +66,34 @@ def test_batch_refuses_what_does_not_fit(tmp_path: Path, exported_models) -> Non
     command = [sys.executable, "-m", "mvs2d_batch.cli", str(folder), "--out", str(tmp_path / "o")]
     done = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "give --pose-convention" in done.stderr
+
+
+def test_the_actor_names_what_fails_and_writes_the_rest(tmp_path: Path, exported_models) -> None:
+    """Blocks through the actor (no Ray): a truncated image fails every frame that uses it,
+    naming the file; a frame whose files cannot be written (a folder in the way) fails alone
+    while the others are written by the actor's threads."""
+    from mvs2d_batch.plan import plan
+    from mvs2d_batch.run import DepthActor
+
+    actor = DepthActor(str(exported_models("scannet")), 2, "cpu", "fp32", 0.0)
+    folder = small_folder(tmp_path / "room")
+
+    def block(out: Path) -> dict[str, list]:
+        rows = plan([folder], out, "camera_to_world", None, None, 2).rows
+        return actor({key: np.array([row[key] for row in rows], dtype=object) for key in rows[0]})
+
+    (tmp_path / "out" / "000001_depth.npy").mkdir(parents=True)
+    answer = block(tmp_path / "out")
+    assert answer["name"] == [f"out/{stem}" for stem in FRAMES]
+    assert answer["error"][0] == answer["error"][2] == "" and answer["warnings"] == [""] * 3
+    assert "000001_depth.npy" in answer["error"][1]
+    assert [(tmp_path / "out" / f"{stem}_depth.png").is_file() for stem in FRAMES] == [
+        True,
+        False,
+        True,
+    ]
+    image = folder / "rgb" / "000001.jpg"
+    image.write_bytes(image.read_bytes()[:100])
+    answer = block(tmp_path / "again")
+    message = f"{image}: truncated or corrupt JPEG (no frame header)"
+    assert answer["error"] == [message] * 3
