@@ -22,7 +22,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import httpx
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
@@ -37,6 +36,7 @@ from model_export.evaluation import (  # noqa: E402
 )
 from model_export.export import random_inputs  # noqa: E402
 from model_export.validation import HIGH_RESOLUTION, cpu_model, validation_data  # noqa: E402
+from model_export.working_resolution import latency_request  # noqa: E402
 from mvs2d_contract.runtime import (  # noqa: E402
     ExecutionPath,
     openvino_device,
@@ -62,14 +62,6 @@ def cpu_line() -> str:
     return (
         f"CPU: {cpu_model()}; bf16 flags: {', '.join(flags)}; OpenVINO capabilities: {capabilities}"
     )
-
-
-def request(refs: int) -> DepthQuery:
-    """A 640x480 request with ``refs`` references (random images, plausible cameras)."""
-    source, references, k, transforms = random_inputs(refs, 480, 640, seed=refs)
-    poses = np.concatenate([np.eye(4)[None], transforms[0].astype(np.float64)])
-    images = [source[0].transpose(1, 2, 0), *(r.transpose(1, 2, 0) for r in references[0])]
-    return DepthQuery(images[0], images[1:], k[0, 0], poses, "world_to_camera")
 
 
 def median_estimate(engine: DepthEngine, query: DepthQuery, repeats: int) -> tuple[float, float]:
@@ -114,7 +106,7 @@ def speed(models: dict[str, Path], repeats: int) -> None:
         engine = DepthEngine(model, EngineOptions(provider=provider, precision=precision))
         for size in SIZES:
             for refs in REFERENCES:
-                query = replace(request(refs), working_resolution=size)
+                query = replace(latency_request(refs), working_resolution=size)
                 seconds, grids = median_estimate(engine, query, repeats)
                 baseline.setdefault((size, refs), seconds)
                 ratio = baseline[(size, refs)] / seconds

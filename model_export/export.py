@@ -281,6 +281,13 @@ def main(argv: list[str] | None = None) -> int:
         help="also measure on a ScanNet-style folder (frames 2, 3, 4; repeatable)",
     )
     parser.add_argument(
+        "--working-resolutions",
+        metavar="HxW,...",
+        help="choose the default working resolution among these by measurement (best AbsRel "
+        "on the validation data with a 640x480, 2-reference request within 0.25 s on this "
+        "machine) and record it; default: the training resolution",
+    )
+    parser.add_argument(
         "--fp16-weights",
         action="store_true",
         help="store weights as fp16 (half the file; computes in fp32)",
@@ -289,6 +296,16 @@ def main(argv: list[str] | None = None) -> int:
     for folder in args.validation_frames:
         if not all((folder / kind).is_dir() for kind in ("rgb", "depth", "pose")):
             parser.error(f"--validation-frames {folder}: not a folder with rgb/, depth/, pose/")
+    candidates = []
+    if args.working_resolutions:
+        from model_export.working_resolution import parse_sizes
+
+        try:
+            candidates = parse_sizes(args.working_resolutions)
+        except ValueError as err:
+            parser.error(f"--working-resolutions: {err}")
+        if not (args.validation_scenes or args.validation_frames):
+            parser.error("--working-resolutions needs validation data (--validation-scenes N)")
     try:
         if args.official_checkpoint:
             if not args.variant:
@@ -326,15 +343,35 @@ def main(argv: list[str] | None = None) -> int:
     if args.validation_scenes or args.validation_frames:
         for path in outputs:
             _record_validation(args.out, path, args.validation_scenes, args.validation_frames)
+    if candidates:
+        _record_working_resolution(
+            args.out, candidates, args.validation_scenes, args.validation_frames
+        )
     return 0
+
+
+def _record_working_resolution(
+    model: Path, candidates: list[tuple[int, int]], scenes: int, frames: list[Path]
+) -> None:
+    """Choose ``model``'s default working resolution by measurement and record it in it."""
+    from model_export.working_resolution import record_working_resolution
+
+    record = record_working_resolution(model, candidates, scenes, frames)
+    for name, measured in record["candidates"].items():
+        print(
+            f"{model}: {name} AbsRel {measured['absrel']:.4f}, {measured['seconds']:.3f} s "
+            f"({record['path']}, 640x480 with 2 references)"
+        )
+    height, width = record["chosen"]
+    print(f"{model}: default working resolution {height}x{width} ({record['rule']})")
 
 
 def _record_validation(reference: Path, candidate: Path, scenes: int, frames: list[Path]) -> None:
     """Measure ``candidate``'s reduced precisions against ``reference`` and record them in it."""
-    from model_export.validation import validate_precisions, write_validation
+    from model_export.validation import validate_precisions, write_metadata
 
     records, skipped = validate_precisions(reference, candidate, scenes, frames)
-    write_validation(candidate, records)
+    write_metadata(candidate, validation=records)
     for path, record in records.items():
         print(
             f"{candidate}: {path} AbsRel {record['absrel_fp32']:.4f} (fp32) -> "

@@ -41,12 +41,12 @@ HIGH_RESOLUTION = (480, 640)
 """Validated too where the model trains smaller: callers ask for it, and bf16 loses most there."""
 
 
-def write_validation(path: Path, validation: dict) -> None:
-    """Replace the ``validation`` entry of ``path``'s metadata (the graph is untouched)."""
+def write_metadata(path: Path, **fields) -> None:
+    """Replace metadata ``fields`` (e.g. ``validation``) of ``path``; the graph is untouched."""
     model = onnx.load(str(path))
     props = {p.key: p.value for p in model.metadata_props}
     metadata = ModelMetadata.from_props(props)
-    props = {**props, **replace(metadata, validation=validation).to_props()}
+    props = {**props, **replace(metadata, **fields).to_props()}
     del model.metadata_props[:]
     for key, value in props.items():
         entry = model.metadata_props.add()
@@ -65,22 +65,33 @@ def validation_data(
 
     ``rendered(count, size)`` makes the rendered samples (default: the validation seeds, apart
     from training and from the test split)."""
-    rendered = rendered or _rendered
     sizes = [metadata.training_resolution]
     if metadata.training_resolution != HIGH_RESOLUTION:
         sizes.append(HIGH_RESOLUTION)
+    return {
+        name: (size, samples)
+        for size in sizes
+        for name, samples in rendered_validation(scenes, frames, size, rendered, label).items()
+    }
+
+
+def rendered_validation(
+    scenes: int,
+    frames: list[Path],
+    size: tuple[int, int],
+    rendered: Callable[[int, tuple[int, int]], Iterator[Sample]] | None = None,
+    label: str = "rendered validation scenes",
+) -> dict[str, Callable[[], Iterator[Sample]]]:
+    """Data set name -> samples at working ``size``: ``scenes`` rendered ones (see
+    :func:`validation_data`) and frames 2, 3, 4 of each ScanNet-style folder."""
+    rendered = rendered or _rendered
     data = {}
-    for size in sizes:
-        if scenes:
-            data[f"{label} ({scenes}) at {size[0]}x{size[1]}"] = (
-                size,
-                lambda size=size: rendered(scenes, size),
-            )
-        for folder in frames:
-            data[f"{folder.name} at {size[0]}x{size[1]}"] = (
-                size,
-                lambda folder=folder: scannet_folder(folder, 2, [3, 4]),
-            )
+    if scenes:
+        data[f"{label} ({scenes}) at {size[0]}x{size[1]}"] = lambda: rendered(scenes, size)
+    for folder in frames:
+        data[f"{folder.name} at {size[0]}x{size[1]}"] = lambda folder=folder: scannet_folder(
+            folder, 2, [3, 4]
+        )
     return data
 
 

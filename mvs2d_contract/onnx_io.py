@@ -32,6 +32,8 @@ from mvs2d_contract.errors import ContractError
 from mvs2d_contract.sampling import epipolar_sampling
 
 FORMAT_VERSION = "2"
+OPTIONAL_PROPS = ("working_resolution",)
+"""Metadata keys a format-2 file may lack (added after the format; their absence means empty)."""
 SIZE_MULTIPLE = 32
 IMAGE_INPUTS: dict[str, int] = {"source": 4, "references": 5}
 """Image input name -> rank."""
@@ -119,7 +121,18 @@ class ModelMetadata:
     validation: dict = field(default_factory=dict)
     """Reduced-precision paths measured against fp32: ``"provider/precision"`` -> record
     (``model_export.validation``). Empty: none measured, so none is chosen automatically."""
+    working_resolution: dict = field(default_factory=dict)
+    """How the default working resolution was chosen, by measurement at export
+    (``model_export.working_resolution``): ``chosen`` [H, W] and what each candidate scored.
+    Empty (or absent, in files exported before it): the training resolution is the default."""
     format_version: str = FORMAT_VERSION
+
+    @property
+    def default_resolution(self) -> tuple[int, int]:
+        """(H, W) of the default working resolution for a 4:3 source; its pixel count is the
+        budget for other aspects (``service.preprocess.default_working_resolution``)."""
+        chosen = self.working_resolution.get("chosen")
+        return (int(chosen[0]), int(chosen[1])) if chosen else self.training_resolution
 
     def to_props(self) -> dict[str, str]:
         """String key -> string value, as ONNX metadata_props hold them."""
@@ -130,6 +143,7 @@ class ModelMetadata:
         props["attention_strides"] = ",".join(str(v) for v in self.attention_strides)
         props["hypotheses"] = json.dumps(list(self.hypotheses))
         props["validation"] = json.dumps(self.validation, sort_keys=True)
+        props["working_resolution"] = json.dumps(self.working_resolution, sort_keys=True)
         props["output_meanings"] = json.dumps({k: output_meaning(k) for k in self.outputs})
         return props
 
@@ -141,7 +155,9 @@ class ModelMetadata:
                 f"model format_version is {props['format_version']!r}; this build reads "
                 f"{FORMAT_VERSION!r} (re-export the checkpoint with this build's mvs2d-export)"
             )
-        missing = [k for k in cls.__dataclass_fields__ if k not in props]
+        missing = [
+            k for k in cls.__dataclass_fields__ if k not in props and k not in OPTIONAL_PROPS
+        ]
         if missing:
             raise ContractError(f"model metadata lacks {missing} (is it an mvs2d export?)")
         try:
@@ -162,6 +178,7 @@ class ModelMetadata:
                 hypotheses=tuple(float(v) for v in json.loads(props["hypotheses"])),
                 quantization=props["quantization"],
                 validation=json.loads(props["validation"]),
+                working_resolution=json.loads(props.get("working_resolution", "{}")),
             )
         except (ValueError, TypeError) as err:
             raise ContractError(f"model metadata does not parse: {err}") from err
@@ -182,6 +199,16 @@ class ModelMetadata:
         if metadata.quantization not in QUANTIZATIONS:
             raise ContractError(
                 f"model quantization {metadata.quantization!r} is not one of {list(QUANTIZATIONS)}"
+            )
+        chosen = metadata.working_resolution.get("chosen")
+        if chosen is not None and not (
+            isinstance(chosen, list)
+            and len(chosen) == 2
+            and all(isinstance(v, int) and v > 0 and v % SIZE_MULTIPLE == 0 for v in chosen)
+        ):
+            raise ContractError(
+                f"model working_resolution.chosen {chosen!r} is not [H, W] multiples of "
+                f"{SIZE_MULTIPLE}"
             )
         expected = output_names("uncertainty" in metadata.outputs, metadata.attention_layers)
         if metadata.outputs != expected:

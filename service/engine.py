@@ -185,8 +185,9 @@ class DepthEngine:
         return create_session(str(self.path), self.choice.path, settings)
 
     def warm_up(self) -> None:
-        """One inference at the training size, so the first request pays no start-up cost."""
-        height, width = self.metadata.training_resolution
+        """One inference at the default working size, so the first request pays no start-up
+        cost."""
+        height, width = self.metadata.default_resolution
         views = max(2, self.metadata.trained_views) if self.multi_view else 1
         image = np.full((height, width, 3), 0.5, dtype=np.float32)
         k = np.array([[0.9 * width, 0, width / 2], [0, 0.9 * width, height / 2], [0, 0, 1]])
@@ -222,7 +223,7 @@ class DepthEngine:
             check_working_resolution(query.working_resolution)
             if query.working_resolution is not None
             else default_working_resolution(
-                images[0][0].shape[:2], int(np.prod(self.metadata.training_resolution))
+                images[0][0].shape[:2], int(np.prod(self.metadata.default_resolution))
             )
         )
         stacked = np.empty((views, 3, *size), dtype=np.float32)

@@ -37,7 +37,8 @@ class DepthOptions(BaseModel):
     )
     working_resolution: tuple[int, int] | None = Field(
         None,
-        description="[height, width] the network runs at (multiples of 32); default: the model's.",
+        description="[height, width] the network runs at (multiples of 32); default: the model's "
+        "(GET /v1/model: default_working_resolution).",
     )
     format: OutputFormat | None = Field(
         None, description="Answer format (also as ?format= or via Accept): npz, json or png."
@@ -119,6 +120,14 @@ class ModelInfo(BaseModel):
     num_hypotheses: int
     trained_views: int
     training_resolution: list[int]
+    default_working_resolution: list[int] = Field(
+        description="[H, W] a 4:3 request runs at when it names none (other aspects: the same "
+        "pixel count)"
+    )
+    working_resolution_choice: dict = Field(
+        description="how that default was chosen at export: the candidates' AbsRel and "
+        "latency (empty: the training resolution, unmeasured)"
+    )
     training_data: str
     weights: str
     outputs: dict[str, str]

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from test_golden import TOLERANCE_X_NOISE
 
-from model_export.validation import write_validation
+from model_export.validation import write_metadata
 from mvs2d_contract.onnx_io import ModelMetadata
 from mvs2d_contract.runtime import (
     MAX_ABSREL_CHANGE,
@@ -96,7 +96,9 @@ def _with_validation(source: Path, folder: Path, change: float) -> Path:
     out = folder / f"validated_{change}.onnx"
     out.write_bytes(source.read_bytes())
     record = {"absrel_fp32": 0.1, "absrel": 0.1 * (1 + change), "absrel_change": change}
-    write_validation(out, {"openvino/bf16": {**record, "data": {}, "cpu": "test", "date": "-"}})
+    write_metadata(
+        out, validation={"openvino/bf16": {**record, "data": {}, "cpu": "test", "date": "-"}}
+    )
     return out
 
 

@@ -115,6 +115,9 @@ def test_model_health_and_metrics(server) -> None:
         and info["depth_range"] == [0.3, 10.1]
         and info["trained_views"] == 3
     )
+    # no measured default: the training resolution
+    assert info["default_working_resolution"] == info["training_resolution"]
+    assert info["working_resolution_choice"] == {}
     # auto on a model with no recorded validation: fp32, on OpenVINO where it is installed.
     provider = "cpu" if openvino_device() is None else "openvino"
     execution = info["execution"]

@@ -39,6 +39,8 @@ async def model_info(state: State) -> ModelInfo:
         num_hypotheses=m.num_hypotheses,
         trained_views=m.trained_views,
         training_resolution=list(m.training_resolution),
+        default_working_resolution=list(m.default_resolution),
+        working_resolution_choice=m.working_resolution,
         training_data=m.training_data,
         weights=m.weights,
         outputs={k: OUTPUT_MEANINGS[k] for k in engine.output_names},
