@@ -1,6 +1,7 @@
 """Every execution path side by side: speed by resolution and view count, accuracy, cold start.
 
     python benchmarks/execution_paths.py [--model M.onnx] [--int8 M.int8.onnx] [--repeats 5]
+        [--parts speed,accuracy,cold-start]
 
 Paths: cpu/fp32, openvino/fp32, openvino/bf16 (where the CPU has native bf16), and with
 ``--int8`` cpu/int8 and openvino/int8; plus PyTorch eager fp32 on the bundled checkpoint. Speed
@@ -169,7 +170,16 @@ def main() -> None:
     parser.add_argument("--int8", type=Path, help="an int8 twin of --model")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--scenes", type=int, default=8, help="synthetic test scenes")
+    parser.add_argument(
+        "--parts",
+        default="speed,accuracy,cold-start",
+        help="comma-separated: which of speed, accuracy, cold-start to run (default all)",
+    )
     args = parser.parse_args()
+    parts = set(args.parts.split(","))
+    unknown = parts - {"speed", "accuracy", "cold-start"}
+    if unknown:
+        parser.error(f"--parts: unknown {sorted(unknown)}")
     print(cpu_line())
     models = {}
     for name in FLOAT_PATHS + (INT8_PATHS if args.int8 else ()):
@@ -180,9 +190,12 @@ def main() -> None:
             print(f"- {name}: skipped ({reason})")
             continue
         models[name] = model
-    speed(models, args.repeats)
-    accuracy(models, args.scenes)
-    cold_start(args.model)
+    if "speed" in parts:
+        speed(models, args.repeats)
+    if "accuracy" in parts:
+        accuracy(models, args.scenes)
+    if "cold-start" in parts:
+        cold_start(args.model)
 
 
 if __name__ == "__main__":
