@@ -1,5 +1,7 @@
 """The renderer: deterministic, exact depth, photo-consistent views, held-out test seeds."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -170,3 +172,23 @@ def test_steps_cycle_through_framings_and_the_pool_renders_each_once(tmp_path) -
     assert dataset[2]["window"][2:].tolist() == [128, 128]
     names = {p.parent.name.split("_")[1:3] == ["64x64", "of"] for p in tmp_path.rglob("*.pt")}
     assert names == {True}
+
+
+def test_the_fingerprint_covers_every_module_the_renderer_imports() -> None:
+    """The cache's fingerprint hashes RENDERER_MODULES only (so that other modules of the
+    package can change without a pool being rendered again): every module of the package that
+    those import must be among them."""
+    import ast
+
+    from model_export.data.synthetic import RENDERER_MODULES
+
+    package = Path(__file__).resolve().parents[1] / "model_export" / "data"
+    for name in RENDERER_MODULES:
+        tree = ast.parse((package / name).read_text())
+        imported = {
+            node.module.rsplit(".", 1)[1] + ".py"
+            for node in ast.walk(tree)
+            if isinstance(node, ast.ImportFrom)
+            and (node.module or "").startswith("model_export.data.")
+        }
+        assert imported <= set(RENDERER_MODULES), (name, imported - set(RENDERER_MODULES))

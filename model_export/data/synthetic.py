@@ -162,13 +162,18 @@ def render_sample(
     }
 
 
+RENDERER_MODULES = ("render.py", "scenes.py", "synthetic.py", "textures.py")
+"""The modules a sample's render depends on (this package's others, such as ``sequences``, do
+not: changing them must not send a scene pool to be rendered again)."""
+
+
 @functools.cache
 def renderer_fingerprint() -> str:
-    """A hash of the renderer's source (this package's ``.py`` files): part of every cache path,
-    so that samples rendered by other code are never read back as this code's renders."""
+    """A hash of the renderer's source (:data:`RENDERER_MODULES`): part of every cache path, so
+    that samples rendered by other code are never read back as this code's renders."""
     digest = hashlib.sha256()
-    for path in sorted(Path(__file__).parent.glob("*.py")):
-        digest.update(path.read_bytes())
+    for name in RENDERER_MODULES:
+        digest.update((Path(__file__).parent / name).read_bytes())
     return digest.hexdigest()[:12]
 
 
