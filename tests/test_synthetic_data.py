@@ -116,16 +116,18 @@ def test_the_cache_returns_exact_renders_and_reads_what_it_holds(tmp_path) -> No
     assert not list(tmp_path.rglob("*.tmp"))
 
 
-def test_a_window_of_a_large_camera_is_that_crop_of_its_frame() -> None:
+@pytest.mark.parametrize("focal_range", [None, (0.55, 1.25)])
+def test_a_window_of_a_large_camera_is_that_crop_of_its_frame(focal_range) -> None:
     """The crop/intrinsics consistency of scale-robust training: a 64x96 window of a 128x160
     camera renders exactly the pixels of the whole 128x160 frame at the window's origin, with
-    the principal point shifted by that origin (same scene, same cameras)."""
+    the principal point shifted by that origin (same scene, same cameras), whatever the lens."""
     from model_export.data.synthetic import window_origin
 
     seed, window, full = 11, (64, 96), (128, 160)
-    whole = render_sample(seed, size=full, with_camera_effects=False)
-    crop = render_sample(seed, size=window, full_size=full, with_camera_effects=False)
-    y, x = window_origin(seed, Framing(window, full))
+    lens = {"with_camera_effects": False, "focal_range": focal_range}
+    whole = render_sample(seed, size=full, **lens)
+    crop = render_sample(seed, size=window, full_size=full, **lens)
+    y, x = window_origin(seed, Framing(window, full, focal_range))
     assert crop["window"].tolist() == [y, x, *full] and (y, x) != (0, 0)
     torch.testing.assert_close(
         crop["depths"],
@@ -192,3 +194,19 @@ def test_the_fingerprint_covers_every_module_the_renderer_imports() -> None:
             and (node.module or "").startswith("model_export.data.")
         }
         assert imported <= set(RENDERER_MODULES), (name, imported - set(RENDERER_MODULES))
+
+
+def test_a_focal_range_sets_the_lens_and_nothing_else() -> None:
+    """Focal lengths fall in the framing's range (x the camera's width; the default lens is
+    0.81-0.99 x); the scene and the poses are those of the default lens (one draw apart)."""
+    wide = Framing.parse("64x96_f0.5-0.6")
+    assert (wide.size, wide.focal_range, str(wide)) == ((64, 96), (0.5, 0.6), "64x96_f0.5-0.6")
+    focals = []
+    for seed in range(6):
+        lens = render_sample(seed, size=(64, 96), focal_range=wide.focal_range)
+        default = render_sample(seed, size=(64, 96))
+        assert torch.equal(lens["world_to_camera"], default["world_to_camera"])
+        focals.append((lens["intrinsics"][0, 0, 0] / 96, default["intrinsics"][0, 0, 0] / 96))
+    assert all(0.5 <= wide_f <= 0.6 and 0.81 <= default_f <= 0.99 for wide_f, default_f in focals)
+    with pytest.raises(ValueError, match="must be 0 < low <= high"):
+        Framing.parse("64x96_f0.9-0.5")

@@ -238,16 +238,22 @@ def camera_group(
     size: tuple[int, int],
     full_size: tuple[int, int] | None = None,
     origin: tuple[int, int] = (0, 0),
+    focal_range: tuple[float, float] | None = None,
 ) -> CameraGroup:
     """A source camera and ``views - 1`` references in handheld-capture geometry.
 
     ``full_size`` (H, W): the cameras are those of a ``full_size`` image, and each view is its
     ``size`` window whose top-left pixel is ``origin`` (y, x) of the full image (K's principal
-    point shifted by ``origin``): full-resolution pixel scale at the window's cost. The draws
-    from ``rng`` are the same either way.
+    point shifted by ``origin``): full-resolution pixel scale at the window's cost.
+    ``focal_range`` (low, high): the focal length is uniform in that range x the full width
+    (None: 0.9 x U(0.9, 1.1) x the width). The draws from ``rng`` are the same either way.
     """
     full_height, full_width = full_size or size
-    focal = 0.9 * full_width * rng.uniform(0.9, 1.1)
+    focal = (
+        0.9 * full_width * rng.uniform(0.9, 1.1)
+        if focal_range is None
+        else full_width * rng.uniform(*focal_range)
+    )
     k = np.array(
         [
             [focal, 0, full_width / 2 * rng.uniform(0.97, 1.03) - 0.5 - origin[1]],

@@ -33,28 +33,42 @@ WINDOW_STREAM = 1
 @dataclass(frozen=True)
 class Framing:
     """What a sample's views show: whole ``size`` (H, W) frames, or ``size`` windows of
-    ``full_size`` cameras (the full-resolution pixel scale at the window's cost)."""
+    ``full_size`` cameras (the full-resolution pixel scale at the window's cost), taken with
+    focal lengths drawn uniformly in ``focal_range`` x the camera's width (None: the default
+    lens, 0.81-0.99 x the width, about 54-63 degrees across). Aspect ratios are those of
+    ``size`` and ``full_size``."""
 
     size: tuple[int, int]
     full_size: tuple[int, int] | None = None
+    focal_range: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         full = self.full_size
         if full is not None and (full[0] < self.size[0] or full[1] < self.size[1]):
             raise ValueError(f"a {self.size} window does not fit a {full} frame")
+        if self.focal_range is not None and not 0 < self.focal_range[0] <= self.focal_range[1]:
+            raise ValueError(f"focal range {self.focal_range} must be 0 < low <= high")
 
     @classmethod
     def parse(cls, text: str) -> "Framing":
-        """``"192x256"`` (whole frames) or ``"192x256@480x640"`` (windows of larger frames)."""
-        window, _, full = text.strip().partition("@")
+        """``"192x256"`` (whole frames), ``"192x256@480x640"`` (windows of larger frames), either
+        with ``_fLOW-HIGH`` (focal lengths in widths: ``"192x256@432x768_f0.6-1.2"``)."""
+        framing, _, focal = text.strip().partition("_f")
+        window, _, full = framing.partition("@")
         try:
-            return cls(_size(window), _size(full) if full else None)
+            low, high = (float(v) for v in focal.split("-")) if focal else (None, None)
+            return cls(_size(window), _size(full) if full else None, (low, high) if focal else None)
         except ValueError as err:
-            raise ValueError(f"framing {text!r}: expected HxW or HxW@HxW ({err})") from None
+            raise ValueError(
+                f"framing {text!r}: expected HxW or HxW@HxW, then _fLOW-HIGH or nothing ({err})"
+            ) from None
 
     def __str__(self) -> str:
         text = f"{self.size[0]}x{self.size[1]}"
-        return text + (f"@{self.full_size[0]}x{self.full_size[1]}" if self.full_size else "")
+        text += f"@{self.full_size[0]}x{self.full_size[1]}" if self.full_size else ""
+        return text + (
+            f"_f{self.focal_range[0]:g}-{self.focal_range[1]:g}" if self.focal_range else ""
+        )
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -113,12 +127,13 @@ def _draw(
     size: tuple[int, int],
     full_size: tuple[int, int] | None = None,
     origin: tuple[int, int] = (0, 0),
+    focal_range: tuple[float, float] | None = None,
 ) -> tuple[Scene, CameraGroup, int]:
     kind = int(rng.integers(2))
     while True:  # deterministic: a scene with no room for the cameras is redrawn from the same rng
         scene, layout = (room_scene if kind == 0 else clutter_scene)(rng, generator)
         try:
-            cameras = camera_group(rng, scene, layout, views, size, full_size, origin)
+            cameras = camera_group(rng, scene, layout, views, size, full_size, origin, focal_range)
             return scene, cameras, kind
         except PlacementError:
             continue
@@ -131,10 +146,12 @@ def render_sample(
     device: str = "cpu",
     with_camera_effects: bool = True,
     full_size: tuple[int, int] | None = None,
+    focal_range: tuple[float, float] | None = None,
 ) -> dict[str, torch.Tensor]:
     """One posed multi-view sample (``with_camera_effects=False``: the bare, photo-consistent
     renders; ``full_size``: each view is the ``size`` window at :func:`window_origin` of a
-    ``full_size`` camera, the same scene and cameras as the whole ``full_size`` sample).
+    ``full_size`` camera, the same scene and cameras as the whole ``full_size`` sample;
+    ``focal_range``: see :class:`Framing`).
 
     Returns:
         ``images`` [V, 3, H, W] in [0, 1] (source first), ``depths`` [V, H, W] z-depth in metres
@@ -143,9 +160,9 @@ def render_sample(
     """
     rng = np.random.default_rng(seed)
     generator = torch.Generator().manual_seed(seed)
-    framing = Framing(size, full_size)
+    framing = Framing(size, full_size, focal_range)
     origin = window_origin(seed, framing)
-    scene, cameras, kind = _draw(rng, generator, views, size, full_size, origin)
+    scene, cameras, kind = _draw(rng, generator, views, size, full_size, origin, focal_range)
     scene = scene.to(device)
     images, depths = [], []
     for k, extrinsics in zip(cameras.intrinsics, cameras.world_to_camera, strict=True):
@@ -165,6 +182,13 @@ def render_sample(
 RENDERER_MODULES = ("render.py", "scenes.py", "synthetic.py", "textures.py")
 """The modules a sample's render depends on (this package's others, such as ``sequences``, do
 not: changing them must not send a scene pool to be rendered again)."""
+
+
+def render_framed(seed: int, views: int, framing: Framing) -> dict[str, torch.Tensor]:
+    """:func:`render_sample` of ``seed`` as ``framing`` says."""
+    return render_sample(
+        seed, views, framing.size, full_size=framing.full_size, focal_range=framing.focal_range
+    )
 
 
 @functools.cache
@@ -197,7 +221,7 @@ class SampleCache:
         path = self.path(seed, views, framing)
         if path.exists():
             return torch.load(path, weights_only=True)
-        sample = render_sample(seed, views, framing.size, full_size=framing.full_size)
+        sample = render_framed(seed, views, framing)
         path.parent.mkdir(parents=True, exist_ok=True)
         temporary = path.with_name(f"{path.stem}.{os.getpid()}.tmp")
         torch.save(sample, temporary)
@@ -261,7 +285,7 @@ class SyntheticDataset(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         seed, framing = self.seed(index), self.framing(index)
         if self.cache is None:
-            return render_sample(seed, self.views, framing.size, full_size=framing.full_size)
+            return render_framed(seed, self.views, framing)
         return self.cache.sample(seed, self.views, framing)
 
 
