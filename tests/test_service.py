@@ -127,6 +127,8 @@ def test_model_health_and_metrics(server) -> None:
         {},
     )
     assert execution["reason"].startswith("asked auto/auto")
+    answer = httpx.post(f"{url}/depth", **multipart(jpeg_bytes(), metadata()), timeout=60)
+    assert answer.status_code == 200  # one request of its own: the stage histograms fill
     text = httpx.get(f"{url}/metrics").text
     assert f'mvs2d_execution_path{{precision="fp32",provider="{provider}"}} 1.0' in text
     for name in (

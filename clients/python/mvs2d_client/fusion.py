@@ -97,7 +97,8 @@ class FusionReport:
 
 
 class _MapCache:
-    """The maps of at most ``size`` frames, least recently used out first."""
+    """The maps of at most ``size`` frames, least recently used out first; each frame's depth
+    is read as float64 with NaN as 0 (no depth), once per load."""
 
     def __init__(self, frames: list[FusionFrame], size: int) -> None:
         self.frames, self.size = frames, size
@@ -107,7 +108,9 @@ class _MapCache:
         if index in self.maps:
             self.maps.move_to_end(index)
         else:
-            self.maps[index] = self.frames[index].read()
+            maps = self.frames[index].read()
+            maps.depth = np.nan_to_num(np.asarray(maps.depth, np.float64), nan=0.0)
+            self.maps[index] = maps
             if len(self.maps) > self.size:
                 self.maps.popitem(last=False)
         return self.maps[index]
@@ -149,7 +152,7 @@ def _filter_one(
     neighbours: list[tuple[FusionFrame, FrameMaps]],
     settings: FusionSettings,
 ) -> FilteredFrame:
-    depth = np.nan_to_num(np.asarray(own.depth, np.float64), nan=0.0)
+    depth = own.depth  # float64, NaN cleaned (see _MapCache)
     height, width = depth.shape
     valid = (depth > 0) & (np.asarray(own.confidence) >= settings.min_confidence)
     v, u = np.nonzero(valid)
@@ -161,7 +164,7 @@ def _filter_one(
     for other, maps in neighbours:
         x, y, z = project(other.intrinsics, to_camera(other.world_to_camera, world))
         ui, vi = np.round(x).astype(np.int64), np.round(y).astype(np.int64)
-        other_depth = np.nan_to_num(np.asarray(maps.depth, np.float64), nan=0.0)
+        other_depth = maps.depth
         oh, ow = other_depth.shape
         inside = (z > 0) & (ui >= 0) & (ui < ow) & (vi >= 0) & (vi < oh)
         ui, vi = np.where(inside, ui, 0), np.where(inside, vi, 0)
