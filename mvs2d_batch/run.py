@@ -4,6 +4,7 @@ scan's files, written atomically by the actors."""
 import json
 import math
 import time
+from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -23,6 +24,10 @@ FRAMES_PER_BLOCK = 10
 """Frames per Ray block: a block is one task and reports when it is whole (one frame per block
 cost 0.43x of a plain loop's rate in task overhead; results, and the progress bar, move by
 blocks)."""
+
+
+PIPELINE_DEPTH = 2
+"""Frames decoded ahead of the engine, and finished frames waiting to be written, at most."""
 
 
 @dataclass
@@ -73,9 +78,10 @@ class DepthActor:
     frame's files and answers its name, error ('' when none), warnings ('; '-joined, '' when
     none) and engine seconds.
 
-    Within a batch the steps overlap: one thread decodes the frames ahead and another writes
-    the finished ones while the engine runs the next (decoding and writing are single-threaded,
-    and at the default working resolution they take longer than the inference)."""
+    Within a batch the steps overlap: one thread decodes the next frames and another writes
+    the finished ones while the engine runs (decoding and writing are single-threaded, and at
+    the default working resolution they take longer than the inference); at most
+    :data:`PIPELINE_DEPTH` frames wait on either side, so memory stays that of a few frames."""
 
     def __init__(
         self, model: str, threads: int, provider: str, precision: str, min_confidence: float
@@ -88,8 +94,14 @@ class DepthActor:
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, list]:
         rows = list(_rows(batch))
-        reads = [self.reader.submit(read_frame, row) for row in rows]
-        answers = [self._estimate(read) for read in reads]
+        reads = deque(self.reader.submit(read_frame, row) for row in rows[:PIPELINE_DEPTH])
+        answers: list[tuple[str | Future, str, float]] = []
+        for index in range(len(rows)):
+            if index + PIPELINE_DEPTH < len(rows):
+                reads.append(self.reader.submit(read_frame, rows[index + PIPELINE_DEPTH]))
+            if index >= PIPELINE_DEPTH and isinstance(answers[-PIPELINE_DEPTH][0], Future):
+                answers[-PIPELINE_DEPTH][0].exception()  # waits: few maps wait to be written
+            answers.append(self._estimate(reads.popleft()))
         return {
             "name": [f"{Path(row['out']).name}/{row['name']}" for row in rows],
             "error": [_written(error) for error, _, _ in answers],
