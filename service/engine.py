@@ -205,9 +205,10 @@ class DepthEngine:
             raise InputError(
                 "references", f"{len(references)} given; at most {self.options.max_references}"
             )
-        images = [checked_image(source, "source", None)]
-        images += [checked_image(r, "references", i) for i, r in enumerate(references)]
-        views = len(images)
+        checked = [checked_image(source, "source", None)]
+        checked += [checked_image(r, "references", i) for i, r in enumerate(references)]
+        views = len(checked)
+        source_size = checked[0][0].shape[:2]
         k = as_per_view_intrinsics(query.intrinsics, views)
         validate_intrinsics(k)
         p = np.asarray(poses, dtype=np.float64)
@@ -223,15 +224,15 @@ class DepthEngine:
             check_working_resolution(query.working_resolution)
             if query.working_resolution is not None
             else default_working_resolution(
-                images[0][0].shape[:2], int(np.prod(self.metadata.default_resolution))
+                source_size, int(np.prod(self.metadata.default_resolution))
             )
         )
         stacked = np.empty((views, 3, *size), dtype=np.float32)
-        for (image, white), out in zip(images, stacked, strict=True):
+        for (image, white), out in zip(checked, stacked, strict=True):
             write_view(image, white, out)
         k_resized = [
             scale_intrinsics(kv, image.shape[:2], size)
-            for (image, _), kv in zip(images, k, strict=True)
+            for (image, _), kv in zip(checked, k, strict=True)
         ]
         images_done = time.perf_counter()
         feed = graph_feed(
@@ -243,7 +244,7 @@ class DepthEngine:
         )
         return PreparedInput(
             feed=feed,
-            source_size=images[0][0].shape[:2],
+            source_size=source_size,
             working_resolution=size,
             depth_scale=1.0 / (per_metre * query.unit_scale),
             timings={
