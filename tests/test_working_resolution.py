@@ -65,3 +65,23 @@ def test_a_bad_recorded_default_is_refused_and_an_older_file_has_none(exported_m
     with pytest.raises(ContractError, match=r"working_resolution.chosen \[200, 256\]"):
         ModelMetadata.from_props(bad)
     assert np.prod(ModelMetadata.from_props(props).default_resolution) > 0
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--working-resolutions", "200x256"], "--working-resolutions: 200x256: sides must be"),
+        (
+            ["--working-resolutions", "192x256", "--validation-scenes", "0"],
+            "--working-resolutions needs validation data",
+        ),
+    ],
+)
+def test_the_export_refuses_what_it_cannot_measure(tmp_path: Path, capsys, extra, message) -> None:
+    from model_export.export import main
+
+    command = ["--checkpoint", str(tmp_path / "none.safetensors"), "--out", str(tmp_path / "o")]
+    with pytest.raises(SystemExit) as stopped:
+        main(command + extra)
+    assert stopped.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # refused before any export
