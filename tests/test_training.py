@@ -97,6 +97,17 @@ def test_config_file_and_flags(tmp_path: Path) -> None:
         assert "unknown settings ['stepz']" in str(err)
     else:
         raise AssertionError("a misspelt setting was accepted")
+    path.write_text('compile = "yes"\n')
+    with pytest.raises(ValueError, match="compile must be true or false, got 'yes'"):
+        load_train_config(path, {})
+
+
+def test_a_boolean_flag_reads_true_and_false(capsys) -> None:
+    from model_export.training.cli import main
+
+    with pytest.raises(SystemExit):  # refused before any work
+        main(["--compile", "maybe", "--steps", "0"])
+    assert "expected true or false, got 'maybe'" in capsys.readouterr().err
 
 
 def test_auto_precision_is_bf16_exactly_where_the_cpu_multiplies_bf16(tmp_path: Path) -> None:
@@ -135,7 +146,7 @@ def test_a_rendered_pool_is_what_training_reads(tmp_path: Path) -> None:
     final = train(config)
     assert sorted(p.name for p in (tmp_path / "cache").rglob("*.pt")) == files
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
-    assert log[0] == {"step": 0, "start": {"device": "cpu", "precision": "fp32"}}
+    assert log[0] == {"step": 0, "start": {"device": "cpu", "precision": "fp32", "compile": False}}
     assert log[-1]["step"] == 3 and "validation" in log[-1]
     weights = read_checkpoint_metadata(final)["weights"]
     assert weights == "mvs2d-train from scratch, 3 steps of batch 2 on a pool of 2 synthetic scenes"

@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
         help="first render the scene pool into sample_cache with this many processes",
     )
     for f in fields(TrainConfig):
-        kind = f.type if f.type in (int, float, str) else str
+        kind = {int: int, float: float, bool: _switch}.get(f.type, str)
         parser.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind, default=None)
     args = vars(parser.parse_args(argv))
     config_path, resume, snapshot_path, pool_workers, stop_at = (
@@ -55,3 +55,13 @@ def main(argv: list[str] | None = None) -> int:
     final = train(config, resume=resume, stop_at=stop_at)
     print(f"wrote {final}")
     return 0
+
+
+def _switch(text: str) -> bool:
+    """A boolean setting's flag value: true/false (or yes/no, 1/0)."""
+    value = text.strip().lower()
+    if value in ("true", "yes", "1"):
+        return True
+    if value in ("false", "no", "0"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")

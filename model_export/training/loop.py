@@ -78,10 +78,17 @@ def train(config: TrainConfig, resume: bool = False, stop_at: int | None = None)
         persistent_workers=config.num_workers > 0,
     )
     model.train()
+    network = torch.compile(model.forward_sampled) if config.compile else model.forward_sampled
     log_file = (out / "log.jsonl").open("a")
     precision = "fp32" if autocast_dtype is None else "bf16"
     log_file.write(
-        json.dumps({"step": step, "start": {"device": str(device), "precision": precision}}) + "\n"
+        json.dumps(
+            {
+                "step": step,
+                "start": {"device": str(device), "precision": precision, "compile": config.compile},
+            }
+        )
+        + "\n"
     )
     log.info("training on %s in %s from step %d", device, precision, step)
     progress = tqdm(total=config.steps, initial=step, desc="train", dynamic_ncols=True)
@@ -94,14 +101,17 @@ def train(config: TrainConfig, resume: bool = False, stop_at: int | None = None)
         poses = pose_augment(
             batch["world_to_camera"], config.pose_noise_degrees, config.pose_noise_metres, step
         )
-        inputs = network_inputs(images, batch["intrinsics"], poses)
+        source, references, intrinsics, ref_from_source = network_inputs(
+            images, batch["intrinsics"], poses
+        )
+        sampling = model.sampling(intrinsics, ref_from_source, tuple(source.shape[-2:]))
         for group in optimizer.param_groups:
             group["lr"] = learning_rate_at(config, step)
         target = batch["depths"][:, :1].to(device)
         with torch.autocast(
             device.type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None
         ):
-            outputs = model(*inputs)
+            outputs = network(source, references, sampling)
         loss = depth_loss(outputs, target, model)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
