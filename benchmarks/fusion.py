@@ -3,6 +3,7 @@ geometry, on rendered scan sequences and on the real ScanNet frames; and fusion'
 a long sequence.
 
     python benchmarks/fusion.py [--frames 20] [--seeds 7007,7008] [--size 480x640]
+        [--model M.onnx] [--parts rendered,real,memory]
 
 Each rendered sequence (``model_export.data.sequences``: a camera panning along a room) is
 scanned by ``mvs2d-client scan`` against a live server on the bundled model, then:
@@ -288,19 +289,29 @@ def main() -> None:
     parser.add_argument("--seeds", default="7007,7008", help="test-split room seeds (offsets)")
     parser.add_argument("--size", default="480x640")
     parser.add_argument("--json", type=Path, help="write the numbers here")
+    parser.add_argument("--model", type=Path, default=BUNDLED_MODEL, help="the served model")
+    parser.add_argument(
+        "--parts", default="rendered,real,memory", help="which of rendered, real, memory to run"
+    )
     parser.add_argument("--memory-child", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.memory_child:
         return memory_child(args.memory_child)
-    print(f"CPU: {cpu_model()}")
+    parts = set(args.parts.split(","))
+    if parts - {"rendered", "real", "memory"}:
+        parser.error(f"--parts: unknown {sorted(parts - {'rendered', 'real', 'memory'})}")
+    print(f"CPU: {cpu_model()}; model {args.model.name}")
     size = tuple(int(v) for v in args.size.split("x"))
     results = {}
-    with tempfile.TemporaryDirectory() as work, running_server(BUNDLED_MODEL) as (url, _):
-        seeds = [int(s) for s in args.seeds.split(",") if s]
-        results["rendered"] = rendered(url, seeds, args.frames, size, Path(work))
-        results["real"] = real_frames(url, Path(work))
-    print("memory (fusion alone, child processes)")
-    results["memory"] = memory()
+    with tempfile.TemporaryDirectory() as work, running_server(args.model) as (url, _):
+        if "rendered" in parts:
+            seeds = [int(s) for s in args.seeds.split(",") if s]
+            results["rendered"] = rendered(url, seeds, args.frames, size, Path(work))
+        if "real" in parts:
+            results["real"] = real_frames(url, Path(work))
+    if "memory" in parts:
+        print("memory (fusion alone, child processes)")
+        results["memory"] = memory()
     if args.json:
         args.json.write_text(json.dumps(results, indent=1) + "\n")
 
