@@ -167,6 +167,14 @@ def test_a_fine_tuned_checkpoint_says_what_it_started_from(tmp_path: Path) -> No
         "mvs2d-train from scratch, 1 steps of batch 1 on fresh synthetic scenes; "
         "then mvs2d-train 2 steps of batch 1 on fresh synthetic scenes"
     )
+    # a checkpoint of another variant is refused, not trained under the config's name
+    other = TrainConfig(
+        **TINY, variant="mono", init_checkpoint=str(first), out_dir=str(tmp_path / "c")
+    )
+    with pytest.raises(
+        ValueError, match="holds variant 'scannet', but the run's variant is 'mono'"
+    ):
+        train(other)
 
 
 def test_the_cosine_schedule_warms_up_and_decays() -> None:

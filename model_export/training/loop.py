@@ -29,7 +29,14 @@ def build_initial_model(config: TrainConfig) -> MVS2D:
     if config.init_official:
         return load_official_checkpoint(config.init_official, config.variant)
     if config.init_checkpoint:
-        return load_checkpoint(config.init_checkpoint)
+        model = load_checkpoint(config.init_checkpoint)
+        if model.config.variant != config.variant:
+            raise ValueError(
+                f"init_checkpoint {config.init_checkpoint} holds variant {model.config.variant!r}, "
+                f"but the run's variant is {config.variant!r}: start a {config.variant!r} run "
+                "from scratch or from a checkpoint of that variant"
+            )
+        return model
     torch.manual_seed(config.seed)
     return MVS2D(get_config(config.variant, training_resolution=(config.height, config.width)))
 
