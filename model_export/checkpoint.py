@@ -26,6 +26,22 @@ class CheckpointError(ValueError):
 
 def strict_load(model: nn.Module, state: dict[str, torch.Tensor], source: str) -> None:
     """Load ``state`` into ``model`` or raise :class:`CheckpointError` naming every bad entry."""
+    _load_fitting(model, state, source, allow_missing=False)
+
+
+def load_shared_tensors(model: nn.Module, path: str | Path) -> list[str]:
+    """Copy every tensor of the checkpoint at ``path`` into ``model``, which may have more (a
+    larger variant); returns the names of the tensors that kept their init. Raises
+    :class:`CheckpointError` when the checkpoint has a tensor the network lacks or shapes it
+    otherwise."""
+    state = _read_tensors(path)
+    return _load_fitting(model, state, str(path), allow_missing=True)
+
+
+def _load_fitting(
+    model: nn.Module, state: dict[str, torch.Tensor], source: str, allow_missing: bool
+) -> list[str]:
+    """Load ``state`` into ``model``; returns the names it lacks (an error unless allowed)."""
     expected = model.state_dict()
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
@@ -37,7 +53,7 @@ def strict_load(model: nn.Module, state: dict[str, torch.Tensor], source: str) -
     problems = [
         f"{label}: {_listing(items)}"
         for label, items in (
-            ("missing", missing),
+            ("missing", [] if allow_missing else missing),
             ("unexpected", unexpected),
             ("wrong shape", mis_shaped),
         )
@@ -45,7 +61,17 @@ def strict_load(model: nn.Module, state: dict[str, torch.Tensor], source: str) -
     ]
     if problems:
         raise CheckpointError(f"{source} does not fit the network. " + "; ".join(problems))
-    model.load_state_dict({k: v.to(expected[k].dtype) for k, v in state.items()}, strict=True)
+    loaded = {k: v.to(expected[k].dtype) for k, v in state.items()}
+    model.load_state_dict(loaded, strict=not allow_missing)
+    return missing
+
+
+def _read_tensors(path: str | Path) -> dict[str, torch.Tensor]:
+    """The tensors of a safetensors file, or :class:`CheckpointError`."""
+    try:
+        return load_file(str(path))
+    except (OSError, SafetensorError) as err:
+        raise CheckpointError(f"cannot read checkpoint {path}: {err}") from err
 
 
 def _listing(items: list[str], limit: int = 8) -> str:
@@ -98,10 +124,7 @@ def config_from_metadata(metadata: dict[str, str]) -> MVS2DConfig:
 def load_checkpoint(path: str | Path) -> MVS2D:
     """Build the network stored in one of our checkpoints, weights loaded strictly, in eval mode."""
     config = config_from_metadata(read_checkpoint_metadata(path))
-    try:
-        state = load_file(str(path))
-    except (OSError, SafetensorError) as err:
-        raise CheckpointError(f"cannot read checkpoint {path}: {err}") from err
+    state = _read_tensors(path)
     model = MVS2D(config)
     strict_load(model, state, str(path))
     return model.eval()

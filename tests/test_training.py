@@ -1,6 +1,7 @@
 """Training lowers the loss, and a resumed run is the same run."""
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -175,6 +176,43 @@ def test_a_fine_tuned_checkpoint_says_what_it_started_from(tmp_path: Path) -> No
         ValueError, match="holds variant 'scannet', but the run's variant is 'mono'"
     ):
         train(other)
+
+
+def test_a_larger_variant_starts_from_the_tensors_it_shares(tmp_path: Path) -> None:
+    from model_export.checkpoint import CheckpointError
+    from model_export.training.loop import build_initial_model
+
+    small = train(TrainConfig(**dict(TINY, steps=1), out_dir=str(tmp_path / "a")))
+    robust = TrainConfig(
+        **dict(TINY, steps=1, variant="scannet_robust", seed=5),
+        init_checkpoint=str(small),
+        init_partial=True,
+        out_dir=str(tmp_path / "b"),
+    )
+    started = build_initial_model(robust).state_dict()
+    shared = load_checkpoint(small).state_dict()
+    assert all(torch.equal(started[name], tensor) for name, tensor in shared.items())
+    fresh = sorted(set(started) - set(shared))
+    assert "feature_extractor.layer3.0.conv1.weight" in fresh
+    # the tensors only the larger variant has are the seeded init, not zeros or copies
+    seeded = build_initial_model(replace(robust, init_checkpoint="", init_partial=False))
+    assert all(torch.equal(started[name], seeded.state_dict()[name]) for name in fresh)
+    train(robust)
+    snapshot(tmp_path / "b", tmp_path / "robust.safetensors")
+    assert load_checkpoint(tmp_path / "robust.safetensors").config.variant == "scannet_robust"
+    assert read_checkpoint_metadata(tmp_path / "robust.safetensors")["weights"] == (
+        "mvs2d-train from scratch, 1 steps of batch 1 on fresh synthetic scenes, its tensors in "
+        "a scannet_robust network (the rest fresh); then mvs2d-train 1 steps of batch 1 on fresh "
+        "synthetic scenes"
+    )
+    # the other way round the checkpoint has tensors the network lacks: refused, named
+    shrink = replace(
+        robust, variant="scannet", init_checkpoint=str(tmp_path / "robust.safetensors")
+    )
+    with pytest.raises(CheckpointError, match=r"unexpected: 82 \(attention.layer3"):
+        build_initial_model(shrink)
+    with pytest.raises(ValueError, match="init_partial needs an init_checkpoint"):
+        TrainConfig(init_partial=True)
 
 
 def test_the_cosine_schedule_warms_up_and_decays() -> None:

@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from model_export.checkpoint import load_checkpoint, save_checkpoint
+from model_export.checkpoint import load_checkpoint, load_shared_tensors, save_checkpoint
 from model_export.config import get_config
 from model_export.inputs import network_inputs
 from model_export.mvs2d import MVS2D
@@ -25,20 +25,28 @@ log = logging.getLogger("mvs2d.train")
 
 
 def build_initial_model(config: TrainConfig) -> MVS2D:
-    """The run's first weights: an original release checkpoint, one of ours, or a seeded init."""
+    """The run's first weights: an original release checkpoint, one of ours (whole, or the part
+    a larger variant shares with it: ``init_partial``), or a seeded init."""
     if config.init_official:
         return load_official_checkpoint(config.init_official, config.variant)
-    if config.init_checkpoint:
+    if config.init_checkpoint and not config.init_partial:
         model = load_checkpoint(config.init_checkpoint)
         if model.config.variant != config.variant:
             raise ValueError(
                 f"init_checkpoint {config.init_checkpoint} holds variant {model.config.variant!r}, "
                 f"but the run's variant is {config.variant!r}: start a {config.variant!r} run "
-                "from scratch or from a checkpoint of that variant"
+                "from scratch, from a checkpoint of that variant, or from this one's shared "
+                "tensors with init_partial = true"
             )
         return model
     torch.manual_seed(config.seed)
-    return MVS2D(get_config(config.variant, training_resolution=(config.height, config.width)))
+    model = MVS2D(get_config(config.variant, training_resolution=(config.height, config.width)))
+    if config.init_partial:
+        fresh = load_shared_tensors(model, config.init_checkpoint)
+        log.info(
+            "init_partial: %d tensors of %s kept their seeded init", len(fresh), config.variant
+        )
+    return model
 
 
 class _StepSampler(torch.utils.data.Sampler[int]):
@@ -166,7 +174,9 @@ def snapshot(out_dir: Path, path: Path, dtype: torch.dtype = torch.float16) -> i
     """Write the run's latest state (``out_dir/last.pt``) as a safetensors checkpoint; returns its step."""
     config = TrainConfig(**json.loads((out_dir / "config.json").read_text()))
     state = torch.load(out_dir / "last.pt", map_location="cpu", weights_only=True)
-    model = build_initial_model(replace(config, init_official="", init_checkpoint=""))
+    model = build_initial_model(
+        replace(config, init_official="", init_checkpoint="", init_partial=False)
+    )
     model.load_state_dict(state["model"])
     step = int(state["step"])
     start = state["started_from"] if "started_from" in state else starting_point(config)

@@ -17,7 +17,10 @@ def starting_point(config: TrainConfig) -> str:
     if config.init_official:
         return f"original release checkpoint {Path(config.init_official).name}"
     if config.init_checkpoint:
-        return read_checkpoint_metadata(config.init_checkpoint).get("weights", "unknown")
+        weights = read_checkpoint_metadata(config.init_checkpoint).get("weights", "unknown")
+        if config.init_partial:
+            return f"{weights}, its tensors in a {config.variant} network (the rest fresh)"
+        return weights
     return ""
 
 

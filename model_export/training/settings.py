@@ -45,7 +45,11 @@ class TrainConfig:
     init_official: str = ""
     """Fine-tune from an original release checkpoint (model.pth) of ``variant``."""
     init_checkpoint: str = ""
-    """Fine-tune from one of our safetensors checkpoints."""
+    """Fine-tune from one of our safetensors checkpoints (of ``variant``, unless init_partial)."""
+    init_partial: bool = False
+    """Start ``variant`` from an ``init_checkpoint`` of a smaller variant: every tensor of the
+    checkpoint is copied (each must exist in ``variant`` with the same shape), the tensors only
+    ``variant`` has keep the seeded init; e.g. ``scannet_robust`` from a ``scannet`` checkpoint."""
     seed: int = 0
     scene_pool: int = 0
     """0: every sample a new scene; P > 0: training repeats the first P seeds (see sample_cache)."""
@@ -57,8 +61,11 @@ class TrainConfig:
     ``height`` x ``width`` frames."""
 
     def __post_init__(self) -> None:
-        if not isinstance(self.compile, bool):
-            raise ValueError(f"compile must be true or false, got {self.compile!r}")
+        for name in ("compile", "init_partial"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        if self.init_partial and not self.init_checkpoint:
+            raise ValueError("init_partial needs an init_checkpoint")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if self.pose_noise_degrees < 0 or self.pose_noise_metres < 0:
