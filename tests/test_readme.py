@@ -56,7 +56,7 @@ def test_the_readme_quick_start_runs_as_written(tmp_path: Path) -> None:
             assert done.returncode == 0, block + done.stdout[-3000:] + done.stderr[-3000:]
             printed += done.stdout
     for view in ("depth.png", "view1.png"):
-        assert f"wrote {view} (640x480, model scannet-" in printed
+        assert f"wrote {view} (640x480, model scannet_robust-" in printed
     assert printed.count("4 frames written, 0 already done, 0 failed") == 3
     assert printed.count("depth metrics over 4 frames") == 3
     assert "1 unit = 0.0411324 m (auto: the median depth of 2153 sparse observations" in printed
@@ -65,4 +65,4 @@ def test_the_readme_quick_start_runs_as_written(tmp_path: Path) -> None:
     assert depth.dtype == np.uint16 and depth.shape == truth.shape == (480, 640)
     metrics = depth_metrics(depth / 1000.0, truth / 1000.0, 0.3, 10.1)
     print(f"sample scene, view 000000: AbsRel {metrics['abs_rel']:.4f}", file=sys.stderr)
-    assert metrics["abs_rel"] < 0.08 and metrics["delta_1.25"] > 0.95  # the README says 0.071
+    assert metrics["abs_rel"] < 0.04 and metrics["delta_1.25"] > 0.98  # the README says 0.030
