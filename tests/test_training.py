@@ -244,8 +244,12 @@ def test_pose_augmentation_keeps_the_source_and_is_seeded() -> None:
 
 @pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "configs").glob("*.toml")))
 def test_shipped_configs_load(path: Path) -> None:
-    """Every committed run configuration parses (settings known, framings well formed)."""
+    """Every committed run configuration parses (settings known, framings well formed), and its
+    init checkpoint is committed, or made in runs/ by a command its comments give."""
     config = load_train_config(path, {})
     assert config.steps > 0 and Path(config.out_dir).parts[0] == "runs"
-    if config.init_checkpoint:
-        assert (Path(__file__).parents[1] / config.init_checkpoint).is_file()
+    start = config.init_checkpoint
+    if start.startswith("runs/"):
+        assert f"> {start}" in path.read_text() or f"--snapshot {start}" in path.read_text()
+    elif start:
+        assert (Path(__file__).parents[1] / start).is_file()
