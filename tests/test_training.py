@@ -59,6 +59,18 @@ def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path: Path, schedule: dic
     )
     log = (tmp_path / "b" / "log.jsonl").read_text().splitlines()
     assert [line.count('"step": 3') for line in log].count(1) == 1
+    # the weights say how they were trained: framings, pose noise and schedule
+    recipe = (
+        "(framings 64x64, 64x64@128x128; reference poses perturbed by up to 2 deg and 5 cm; "
+        "lr 0.0002 cosine)"
+        if schedule
+        else "(64x64 frames; lr 0.0002 constant)"
+    )
+    weights = read_checkpoint_metadata(tmp_path / "snapshot.safetensors")["weights"]
+    assert (
+        weights
+        == f"mvs2d-train from scratch, 4 steps of batch 1 on fresh synthetic scenes {recipe}"
+    )
 
 
 def test_training_lowers_the_loss_on_a_fixed_batch(tmp_path: Path) -> None:
@@ -150,7 +162,10 @@ def test_a_rendered_pool_is_what_training_reads(tmp_path: Path) -> None:
     assert log[0] == {"step": 0, "start": {"device": "cpu", "precision": "fp32", "compile": False}}
     assert log[-1]["step"] == 3 and "validation" in log[-1]
     weights = read_checkpoint_metadata(final)["weights"]
-    assert weights == "mvs2d-train from scratch, 3 steps of batch 2 on a pool of 2 synthetic scenes"
+    assert weights == (
+        "mvs2d-train from scratch, 3 steps of batch 2 on a pool of 2 synthetic scenes"
+        " (64x64 frames; lr 0.0002 constant)"
+    )
     with pytest.raises(ValueError, match="needs scene_pool > 0 and a sample_cache"):
         render_pool(TrainConfig(**TINY, sample_cache=str(tmp_path / "cache")), workers=1)
 
@@ -165,8 +180,8 @@ def test_a_fine_tuned_checkpoint_says_what_it_started_from(tmp_path: Path) -> No
     save_checkpoint(load_checkpoint(first), first, extra={"weights": "something else"})
     snapshot(tmp_path / "b", tmp_path / "tuned.safetensors")
     assert read_checkpoint_metadata(tmp_path / "tuned.safetensors")["weights"] == (
-        "mvs2d-train from scratch, 1 steps of batch 1 on fresh synthetic scenes; "
-        "then mvs2d-train 2 steps of batch 1 on fresh synthetic scenes"
+        "mvs2d-train from scratch, 1 steps of batch 1 on fresh synthetic scenes (64x64 frames; lr 0.0002 constant); "
+        "then mvs2d-train 2 steps of batch 1 on fresh synthetic scenes (64x64 frames; lr 0.0002 constant)"
     )
     # a checkpoint of another variant is refused, not trained under the config's name
     other = TrainConfig(
@@ -201,9 +216,9 @@ def test_a_larger_variant_starts_from_the_tensors_it_shares(tmp_path: Path) -> N
     snapshot(tmp_path / "b", tmp_path / "robust.safetensors")
     assert load_checkpoint(tmp_path / "robust.safetensors").config.variant == "scannet_robust"
     assert read_checkpoint_metadata(tmp_path / "robust.safetensors")["weights"] == (
-        "mvs2d-train from scratch, 1 steps of batch 1 on fresh synthetic scenes, its tensors in "
-        "a scannet_robust network (the rest fresh); then mvs2d-train 1 steps of batch 1 on fresh "
-        "synthetic scenes"
+        "mvs2d-train from scratch, 1 steps of batch 1 on fresh synthetic scenes (64x64 frames; "
+        "lr 0.0002 constant), its tensors in a scannet_robust network (the rest fresh); then "
+        "mvs2d-train 1 steps of batch 1 on fresh synthetic scenes (64x64 frames; lr 0.0002 constant)"
     )
     # the other way round the checkpoint has tensors the network lacks: refused, named
     shrink = replace(

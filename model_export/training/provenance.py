@@ -24,10 +24,29 @@ def starting_point(config: TrainConfig) -> str:
     return ""
 
 
+def recipe(config: TrainConfig) -> str:
+    """How the run's steps were drawn and weighted: framings, pose noise and learning rate,
+    e.g. ``192x256 frames; lr 0.0002 constant``."""
+    parts = [
+        f"framings {config.framings}"
+        if config.framings
+        else f"{config.height}x{config.width} frames"
+    ]
+    if config.pose_noise_degrees or config.pose_noise_metres:
+        parts.append(
+            f"reference poses perturbed by up to {config.pose_noise_degrees:g} deg and "
+            f"{config.pose_noise_metres * 100:g} cm"
+        )
+    parts.append(f"lr {config.learning_rate:g} {config.lr_schedule}")
+    return "; ".join(parts)
+
+
 def provenance(config: TrainConfig, step: int, start: str) -> str:
     """What a checkpoint of this run at ``step`` is: its ``start`` and its training."""
     scenes = f"a pool of {config.scene_pool}" if config.scene_pool else "fresh"
-    trained = f"{step} steps of batch {config.batch_size} on {scenes} synthetic scenes"
+    trained = (
+        f"{step} steps of batch {config.batch_size} on {scenes} synthetic scenes ({recipe(config)})"
+    )
     return (
         f"{start}; then mvs2d-train {trained}" if start else f"mvs2d-train from scratch, {trained}"
     )
