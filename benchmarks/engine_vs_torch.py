@@ -36,9 +36,8 @@ def child(
     import time
 
     sys.path.insert(0, str(ROOT))
-    from model_export.evaluation import read_metadata
     from model_export.export import random_inputs
-    from mvs2d_contract.onnx_io import graph_feed
+    from mvs2d_contract.onnx_io import graph_feed, read_metadata
 
     inputs = random_inputs(refs, height, width, seed=0)
     if backend == "onnxruntime":

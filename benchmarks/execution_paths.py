@@ -32,12 +32,12 @@ from live_server import running_server  # noqa: E402
 from model_export.evaluation import (  # noqa: E402
     evaluate,
     onnx_predictor,
-    read_metadata,
     synthetic_test_split,
 )
 from model_export.export import random_inputs  # noqa: E402
 from model_export.validation import HIGH_RESOLUTION, cpu_model, validation_data  # noqa: E402
 from model_export.working_resolution import latency_request  # noqa: E402
+from mvs2d_contract.onnx_io import read_metadata  # noqa: E402
 from mvs2d_contract.runtime import (  # noqa: E402
     ExecutionPath,
     openvino_device,

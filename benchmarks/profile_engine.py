@@ -21,9 +21,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from engine_vs_torch import _export_deterministic  # noqa: E402
 
-from model_export.evaluation import read_metadata  # noqa: E402
 from model_export.export import random_inputs  # noqa: E402
-from mvs2d_contract.onnx_io import graph_feed  # noqa: E402
+from mvs2d_contract.onnx_io import graph_feed, read_metadata  # noqa: E402
 
 
 def session(

@@ -16,7 +16,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import onnx
 import torch
 import torch.nn.functional as F
 
@@ -29,7 +28,7 @@ from model_export.mvs2d import MVS2D, inverse_depth_range
 from model_export.official import load_official_checkpoint
 from model_export.plane_sweep import plane_sweep_depth
 from mvs2d_contract import POSE_CONVENTIONS, ContractError, scale_intrinsics, to_world_to_camera
-from mvs2d_contract.onnx_io import ModelMetadata, graph_feed
+from mvs2d_contract.onnx_io import ModelMetadata, graph_feed, read_metadata
 from mvs2d_contract.runtime import (
     ExecutionPath,
     PathUnavailable,
@@ -113,12 +112,6 @@ def network_predictor(model: MVS2D) -> Predictor:
             return model(*inputs)["depth"]
 
     return predict
-
-
-def read_metadata(path: Path) -> ModelMetadata:
-    """The contract metadata of an exported model file (its graph is not loaded)."""
-    model = onnx.load(str(path), load_external_data=False)
-    return ModelMetadata.from_props({p.key: p.value for p in model.metadata_props})
 
 
 def onnx_predictor(

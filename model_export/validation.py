@@ -22,12 +22,11 @@ from model_export.evaluation import (
     Sample,
     evaluate,
     onnx_predictor,
-    read_metadata,
     rendered_samples,
     scannet_folder,
 )
 from model_export.training.datasets import VALIDATION_SEED_BASE
-from mvs2d_contract.onnx_io import ModelMetadata
+from mvs2d_contract.onnx_io import ModelMetadata, read_metadata
 from mvs2d_contract.runtime import ExecutionPath, unavailable_reason
 
 REDUCED_PATHS = {

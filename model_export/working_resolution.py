@@ -17,9 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from model_export.evaluation import evaluate, onnx_predictor, read_metadata
+from model_export.evaluation import evaluate, onnx_predictor
 from model_export.export import random_inputs
 from model_export.validation import cpu_model, rendered_validation, write_metadata
+from mvs2d_contract.onnx_io import read_metadata
 from service.engine import DepthEngine, DepthQuery, EngineOptions
 
 MAX_LATENCY_S = 0.25

@@ -25,8 +25,11 @@ instead of 0.17 s at 480x640). Callers need not fetch them.
 
 import json
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 import numpy as np
+import onnx
+from google.protobuf.message import DecodeError
 
 from mvs2d_contract.errors import ContractError
 from mvs2d_contract.sampling import epipolar_sampling
@@ -214,6 +217,17 @@ class ModelMetadata:
         if metadata.outputs != expected:
             raise ContractError(f"model outputs {list(metadata.outputs)} do not match the contract")
         return metadata
+
+
+def read_metadata(path: Path) -> ModelMetadata:
+    """The contract metadata of a model file, parsed from its protobuf (no session is built, no
+    external data is read). Raises :class:`ContractError` where the file is not an ONNX model or
+    its metadata breaks the contract."""
+    try:
+        model = onnx.load(str(path), load_external_data=False)
+    except DecodeError as err:
+        raise ContractError(f"model file {path} is not a loadable ONNX model: {err}") from err
+    return ModelMetadata.from_props({p.key: p.value for p in model.metadata_props})
 
 
 def check_signature(inputs: dict[str, int], outputs: list[str], metadata: ModelMetadata) -> None:

@@ -32,10 +32,10 @@ from mvs2d_contract import (
 )
 from mvs2d_contract.onnx_io import (
     DEPTH_UNITS,
-    ModelMetadata,
     check_signature,
     graph_feed,
     map_outputs,
+    read_metadata,
 )
 from mvs2d_contract.poses import Axes, PoseConvention
 from mvs2d_contract.runtime import PathChoice, choose_path, create_session, session_options
@@ -141,7 +141,7 @@ class DepthEngine:
         self.path = Path(model_path)
         if not self.path.is_file():
             raise ContractError(f"model file {self.path} does not exist")
-        self.metadata = _read_metadata(self.path)
+        self.metadata = read_metadata(self.path)
         self.choice: PathChoice = choose_path(
             self.metadata, self.options.provider, self.options.precision
         )
@@ -291,17 +291,6 @@ class DepthEngine:
         """Depth of one request: :meth:`prepare`, :meth:`infer`, :meth:`finish`."""
         item = self.prepare(query)
         return self.finish(item, self.infer([item])[0])
-
-
-def _read_metadata(path: Path) -> ModelMetadata:
-    """The model's metadata, read before choosing how to run it (a bare CPU session)."""
-    settings = ort.SessionOptions()
-    settings.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
-    try:
-        session = ort.InferenceSession(str(path), settings, providers=["CPUExecutionProvider"])
-    except (Fail, InvalidGraph, InvalidProtobuf, RuntimeException) as err:
-        raise ContractError(f"model file {path} is not a loadable ONNX model: {err}") from err
-    return ModelMetadata.from_props(dict(session.get_modelmeta().custom_metadata_map))
 
 
 def _sha256(path: Path) -> str:

@@ -37,7 +37,7 @@ AbsRel below, and the validation ``mvs2d-export`` records)."""
 
 
 def _float_metadata(exported_models) -> ModelMetadata:
-    from model_export.evaluation import read_metadata
+    from mvs2d_contract.onnx_io import read_metadata
 
     return read_metadata(exported_models("scannet"))
 
