@@ -260,11 +260,22 @@ def test_pose_augmentation_keeps_the_source_and_is_seeded() -> None:
 @pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "configs").glob("*.toml")))
 def test_shipped_configs_load(path: Path) -> None:
     """Every committed run configuration parses (settings known, framings well formed), and its
-    init checkpoint is committed, or made in runs/ by a command its comments give."""
+    init checkpoint is committed, or made in runs/ by a command its comments give, or is the
+    final model of another committed configuration that its comments name."""
     config = load_train_config(path, {})
     assert config.steps > 0 and Path(config.out_dir).parts[0] == "runs"
     start = config.init_checkpoint
+    text = path.read_text()
     if start.startswith("runs/"):
-        assert f"> {start}" in path.read_text() or f"--snapshot {start}" in path.read_text()
+        made_by = [
+            other
+            for other in path.parent.glob("*.toml")
+            if Path(start) == Path(load_train_config(other, {}).out_dir) / "model.safetensors"
+        ]
+        assert (
+            f"> {start}" in text
+            or f"--snapshot {start}" in text
+            or any(f"configs/{other.name}" in text for other in made_by)
+        )
     elif start:
         assert (Path(__file__).parents[1] / start).is_file()
