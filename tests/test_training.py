@@ -10,7 +10,7 @@ from safetensors.torch import load_file
 
 from model_export.checkpoint import load_checkpoint, read_checkpoint_metadata, save_checkpoint
 from model_export.training.datasets import render_pool
-from model_export.training.loop import snapshot, train
+from model_export.training.loop import FINAL_MODEL, snapshot, train
 from model_export.training.precision import cpu_has_bf16_matmul, resolve_precision
 from model_export.training.settings import TrainConfig, load_train_config
 
@@ -44,7 +44,7 @@ def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path: Path, schedule: dic
     settings = dict(TINY, **schedule)
     straight = train(TrainConfig(**settings, out_dir=str(tmp_path / "a")))
     stopped = train(TrainConfig(**settings, out_dir=str(tmp_path / "b")), stop_at=2)
-    assert stopped.name == "last.pt" and not (tmp_path / "b" / "model.safetensors").exists()
+    assert stopped.name == "last.pt" and not (tmp_path / "b" / FINAL_MODEL).exists()
     resumed = train(TrainConfig(**settings, out_dir=str(tmp_path / "b")), resume=True)
     a, b = load_file(str(straight)), load_file(str(resumed))
     assert a.keys() == b.keys()
@@ -270,7 +270,7 @@ def test_shipped_configs_load(path: Path) -> None:
         made_by = [
             other
             for other in path.parent.glob("*.toml")
-            if Path(start) == Path(load_train_config(other, {}).out_dir) / "model.safetensors"
+            if Path(start) == Path(load_train_config(other, {}).out_dir) / FINAL_MODEL
         ]
         assert (
             f"> {start}" in text

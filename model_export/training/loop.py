@@ -24,6 +24,10 @@ from model_export.training.validation import validate
 log = logging.getLogger("mvs2d.train")
 
 
+FINAL_MODEL = "model.safetensors"
+"""The file in ``out_dir`` that a finished run writes its final weights to."""
+
+
 def build_initial_model(config: TrainConfig) -> MVS2D:
     """The run's first weights: an original release checkpoint, one of ours (whole, or the part
     a larger variant shares with it: ``init_partial``), or a seeded init."""
@@ -161,7 +165,7 @@ def train(config: TrainConfig, resume: bool = False, stop_at: int | None = None)
             )
         fetch_start = time.perf_counter()
     progress.close()
-    final = out / "model.safetensors"
+    final = out / FINAL_MODEL
     save_checkpoint(model.cpu().eval(), final, extra=checkpoint_metadata(config, step, start))
     return final
 
