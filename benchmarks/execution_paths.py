@@ -104,7 +104,9 @@ def speed(models: dict[str, Path], repeats: int) -> None:
     baseline, two_refs = {}, {}
     for name, model in models.items():
         provider, precision = name.split("/")
-        engine = DepthEngine(model, EngineOptions(provider=provider, precision=precision))
+        # No reference reused: each repeat computes its references, as a fresh request does.
+        options = EngineOptions(provider=provider, precision=precision, reference_cache_mb=0)
+        engine = DepthEngine(model, options)
         for size in SIZES:
             for refs in REFERENCES:
                 query = replace(latency_request(refs), working_resolution=size)

@@ -78,10 +78,19 @@ class EpipolarAttention(nn.Module):
         self.trained_views = trained_views
         """Views per training sample, source included: the view sum is scaled to its references."""
 
+    def reference_keys(self, reference_features: torch.Tensor) -> torch.Tensor:
+        """The key maps [M, c, h, w] of M reference feature-extractor maps [M, C, h, w].
+
+        They depend on one reference image alone, so a caller may compute them once per image
+        and reuse them across requests (``service.reference_cache``).
+        """
+        return self.key(reference_features)
+
     def forward(
         self,
         encoder_feature: torch.Tensor,
-        matching_features: torch.Tensor,
+        source_feature: torch.Tensor,
+        keys: torch.Tensor,
         grid: torch.Tensor,
         outside: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -89,7 +98,8 @@ class EpipolarAttention(nn.Module):
 
         Args:
             encoder_feature: [B, C, h, w] the source image's depth-encoder feature.
-            matching_features: [B, N+1, C, h, w] feature-extractor maps, source first.
+            source_feature: [B, C, h, w] the source image's feature-extractor map.
+            keys: [B, N, c, h, w] the references' key maps (:meth:`reference_keys`).
             grid: [B, N, D, h, w, 2] normalised sample positions of the D hypotheses (far to
                 near) in each reference map (``mvs2d_contract.sampling.epipolar_sampling``).
             outside: [B, N, D, h, w] bool, hypotheses outside a reference image or behind it.
@@ -97,14 +107,7 @@ class EpipolarAttention(nn.Module):
             [B, C, h, w] fused depth-encoder feature, and the matching logits [B, N, D, h, w]
             (scaled dot products before the softmax over hypotheses).
         """
-        source_feature = matching_features[:, 0]
-        references = matching_features[:, 1:]
-        batch, views = references.shape[0], references.shape[1]
-        height, width = source_feature.shape[2], source_feature.shape[3]
-
         query = self.query(source_feature)  # [B, c, h, w]
-        keys = self.key(references.flatten(0, 1))
-        keys = keys.reshape(batch, views, keys.shape[1], height, width)  # [B, N, c, h, w]
         sampled = sample_references(keys, grid)  # [B, N, c, D, h, w]
         logits = (query.unsqueeze(1).unsqueeze(3) * sampled).sum(2) * self.scale  # [B, N, D, h, w]
         weights = logits.softmax(dim=2)

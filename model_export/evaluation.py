@@ -28,11 +28,11 @@ from model_export.mvs2d import MVS2D, inverse_depth_range
 from model_export.official import load_official_checkpoint
 from model_export.plane_sweep import plane_sweep_depth
 from mvs2d_contract import POSE_CONVENTIONS, ContractError, scale_intrinsics, to_world_to_camera
-from mvs2d_contract.onnx_io import ModelMetadata, graph_feed, read_metadata
+from mvs2d_contract.onnx_io import ModelMetadata, graph_feed, load_model
 from mvs2d_contract.runtime import (
     ExecutionPath,
     PathUnavailable,
-    create_session,
+    create_sessions,
     session_options,
     unavailable_reason,
 )
@@ -118,18 +118,19 @@ def onnx_predictor(
     path: Path, execution: ExecutionPath, threads: int = 0
 ) -> tuple[Predictor, ModelMetadata]:
     """An exported model run by onnxruntime on ``execution`` (as the service runs it: the grids
-    built in float64 from the cameras, ``mvs2d_contract.runtime``'s session), and its metadata.
+    built in float64 from the cameras, ``mvs2d_contract.runtime``'s sessions: the graph split at
+    the reference keys), and its metadata.
 
     Raises ``PathUnavailable`` where this machine or this model cannot run ``execution``."""
-    metadata = read_metadata(path)
+    model, metadata = load_model(path)
     reason = unavailable_reason(execution, metadata)
     if reason is not None:
         raise PathUnavailable(f"{execution} cannot run {path.name} here: {reason}")
-    session = create_session(str(path), execution, session_options(execution, threads))
+    sessions = create_sessions(model, metadata, execution, session_options(execution, threads))
 
     def predict(*inputs: torch.Tensor) -> torch.Tensor:
         arrays = tuple(np.ascontiguousarray(t.numpy()) for t in inputs)
-        depth = session.run(["depth"], graph_feed(metadata, *arrays))[0]
+        depth = sessions.run(["depth"], graph_feed(metadata, *arrays))[0]
         return torch.from_numpy(depth)
 
     return predict, metadata

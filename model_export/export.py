@@ -33,6 +33,7 @@ from mvs2d_contract.onnx_io import (
     map_outputs,
     matching_logits_name,
     output_names,
+    reference_keys_name,
     sampling_names,
 )
 
@@ -63,10 +64,11 @@ class _Exported(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(
-        self, source: torch.Tensor, references: torch.Tensor, *sampling: torch.Tensor
-    ) -> tuple[torch.Tensor, ...]:
-        out = self.model.forward_sampled(source, references, list(sampling))
+    def forward(self, source: torch.Tensor, *inputs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``inputs``: the references, then the sampling grids and masks (none for ``mono``)."""
+        references, sampling = (inputs[0], list(inputs[1:])) if inputs else (None, [])
+        # The references apart from the source, so that the graph splits at their keys.
+        out = self.model.forward_keyed(source, self.model.reference_keys(references), sampling)
         return tuple(
             out[name]
             for name in output_names(
@@ -155,15 +157,15 @@ def export_onnx(
     names = output_names(model.config.confidence_head, model.config.attention_layers)
     inputs = list(input_ranks(metadata.attention_layers))
     example = graph_feed(metadata, *random_inputs(2, 64, 96, seed=0))
-    axes = {
-        "source": {0: "batch", 2: "height", 3: "width"},
-        "references": {0: "batch", 1: "references", 3: "height", 4: "width"},
-    }
+    axes = {"source": {0: "batch", 2: "height", 3: "width"}}
+    if metadata.attention_layers:
+        axes["references"] = {0: "batch", 1: "references", 3: "height", 4: "width"}
     for stage, stride in zip(metadata.attention_layers, metadata.attention_strides, strict=True):
         stage_axes = {0: "batch", 1: "references", 3: f"height_{stride}", 4: f"width_{stride}"}
         axes.update(
             dict.fromkeys((*sampling_names(stage), matching_logits_name(stage)), stage_axes)
         )
+        axes[reference_keys_name(stage)] = stage_axes
     maps = map_outputs(model.config.confidence_head)
     axes.update(dict.fromkeys(maps, {0: "batch", 2: "height", 3: "width"}))
     with tempfile.TemporaryDirectory() as folder, warnings.catch_warnings():

@@ -11,7 +11,7 @@ from model_export.attention import EpipolarAttention
 from model_export.config import MVS2DConfig
 from model_export.decoder import DepthDecoder, DepthRegressor, FeatureUNet, Refinement
 from model_export.resnet import STAGE_CHANNELS, STAGE_STRIDES, STAGES, ResNet18
-from mvs2d_contract.onnx_io import matching_logits_name, sampling_feed
+from mvs2d_contract.onnx_io import matching_logits_name, reference_keys_name, sampling_feed
 
 DEPTH_FEATURES = 256
 """Channels of the depth features fed to the regressor and the refinement."""
@@ -116,11 +116,77 @@ class MVS2D(nn.Module):
         return [torch.from_numpy(v).to(intrinsics.device) for v in feed.values()]
 
     def forward_sampled(
-        self, source: torch.Tensor, references: torch.Tensor, sampling: list[torch.Tensor]
+        self,
+        source: torch.Tensor,
+        references: torch.Tensor | None,
+        sampling: list[torch.Tensor],
     ) -> dict[str, torch.Tensor]:
         """:meth:`forward` with the geometry already turned into ``sampling`` (see
-        :meth:`sampling`): what the ONNX graph computes."""
-        skips, logits = self._encode(source, references, sampling)
+        :meth:`sampling`). Its outputs also hold each attention stage's matching logits and the
+        references' keys (:meth:`reference_keys`).
+
+        All views go through the feature extractor in one batch, as in the original release
+        (in training its batch norms take statistics over them all); the exported graph runs
+        the references apart instead (:meth:`reference_keys`, then :meth:`forward_keyed`),
+        which in eval mode computes the same.
+        """
+        if self.feature_extractor is None:
+            return self.forward_keyed(source, {}, sampling)
+        batch, count = references.shape[:2]
+        views = torch.cat([source.unsqueeze(1), references], dim=1).flatten(0, 1)
+        source_maps, keys = {}, {}
+        for name, maps in self.matching_maps(views).items():
+            maps = maps.reshape(batch, count + 1, *maps.shape[1:])
+            source_maps[name] = maps[:, 0]
+            keys[name] = self._stage_keys(name, maps[:, 1:])
+        return self.forward_keyed(source, keys, sampling, source_maps)
+
+    def matching_maps(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The feature extractor's maps [M, C, H/s, W/s] of images [M, 3, H, W] at each
+        attention stage."""
+        x = self.feature_extractor.stem(images)  # [M, 64, H/2, W/2]
+        maps = {}
+        for name in self.feature_extractor.stages:
+            x = self.feature_extractor.stage(name, x)
+            if name in self.attention:
+                maps[name] = x
+        return maps
+
+    def reference_keys(self, references: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """What the network takes from the references: one key map [B, N, c, H/s, W/s] per
+        attention stage (c = its channels / ``attention_reduction``; empty for ``mono``, which
+        may be given None).
+
+        Each reference's keys depend on that image alone (the feature extractor, then the
+        stage's key projection), so a server may compute them once per image and reuse them.
+        """
+        if self.feature_extractor is None:
+            return {}
+        batch, count = references.shape[:2]
+        maps = self.matching_maps(references.flatten(0, 1))
+        return {
+            name: self._stage_keys(name, stage_maps.reshape(batch, count, *stage_maps.shape[1:]))
+            for name, stage_maps in maps.items()
+        }
+
+    def _stage_keys(self, name: str, maps: torch.Tensor) -> torch.Tensor:
+        """Keys [B, N, c, h, w] of one stage from the references' maps [B, N, C, h, w]."""
+        keys = self.attention[name].reference_keys(maps.flatten(0, 1))
+        return keys.reshape(maps.shape[0], maps.shape[1], *keys.shape[1:])
+
+    def forward_keyed(
+        self,
+        source: torch.Tensor,
+        keys: dict[str, torch.Tensor],
+        sampling: list[torch.Tensor],
+        source_maps: dict[str, torch.Tensor] | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """:meth:`forward_sampled` with the references already turned into ``keys``
+        (:meth:`reference_keys`); ``source_maps``: the source's :meth:`matching_maps`, computed
+        here where not given. Outputs as :meth:`forward_sampled`."""
+        if source_maps is None and self.feature_extractor is not None:
+            source_maps = self.matching_maps(source)
+        skips, logits = self._encode(source, source_maps or {}, keys, sampling)
         features = self.unet(self.decoder(skips))  # [B, 256 (+1), H/4, W/4]
         depth_features = features[:, :DEPTH_FEATURES]
         coarse, weights, total = self.depth_regressor(depth_features, self.depth_anchors)
@@ -134,31 +200,29 @@ class MVS2D(nn.Module):
             outputs["log_uncertainty"] = log_uncertainty
             outputs["uncertainty"] = log_uncertainty.exp()
         outputs |= {matching_logits_name(name): value for name, value in logits.items()}
-        return outputs
+        return outputs | {reference_keys_name(name): value for name, value in keys.items()}
 
     def _encode(
-        self, source: torch.Tensor, references: torch.Tensor, sampling: list[torch.Tensor]
+        self,
+        source: torch.Tensor,
+        source_maps: dict[str, torch.Tensor],
+        keys: dict[str, torch.Tensor],
+        sampling: list[torch.Tensor],
     ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-        """The depth encoder's skips (``stem``, ``layer1``..``layer4``), fused where configured,
-        and the matching logits [B, N, D, h, w] of each attention stage."""
-        encoder = self.depth_encoder
-        x = encoder.stem(source)
+        """The depth encoder's skips (``stem``, ``layer1``..``layer4``), fused where configured
+        with the source's matching maps and the references' keys, and the matching logits
+        [B, N, D, h, w] of each attention stage."""
+        x = self.depth_encoder.stem(source)
         skips, logits = {"stem": x}, {}
-        matching = None
-        batch, views = references.shape[0], references.shape[1] + 1
-        if self.feature_extractor is not None:
-            all_views = torch.cat([source.unsqueeze(1), references], dim=1).flatten(0, 1)
-            matching = self.feature_extractor.stem(all_views)  # [B*(N+1), 64, H/2, W/2]
         stage_sampling = dict(
             zip(self.attention, zip(sampling[::2], sampling[1::2], strict=True), strict=True)
         )
         for name in STAGES:
-            x = encoder.stage(name, x)
-            if matching is not None and name in self.feature_extractor.stages:
-                matching = self.feature_extractor.stage(name, matching)
+            x = self.depth_encoder.stage(name, x)
             if name in self.attention:
-                stage_maps = matching.reshape(batch, views, *matching.shape[1:])
-                x, logits[name] = self.attention[name](x, stage_maps, *stage_sampling[name])
+                x, logits[name] = self.attention[name](
+                    x, source_maps[name], keys[name], *stage_sampling[name]
+                )
             skips[name] = x
         return skips, logits
 

@@ -61,7 +61,8 @@ def choose_working_resolution(
     """
     metadata = read_metadata(model)
     depth_range = (metadata.min_depth, metadata.max_depth)
-    engine = DepthEngine(model, EngineOptions(warmup=False))
+    # Every reference computed, as for a request whose references the server has not seen.
+    engine = DepthEngine(model, EngineOptions(warmup=False, reference_cache_mb=0))
     predict, _ = onnx_predictor(model, engine.choice.path)
     query = latency_request(LATENCY_REFERENCES)
     measured = {}

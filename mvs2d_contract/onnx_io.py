@@ -3,7 +3,7 @@
 This is the only description of what passes from training (``model_export.export`` writes it) to
 serving (``service.engine`` reads it); both sides test against it.
 
-Format 2. The epipolar geometry is not in the graph: the caller computes it in float64 with
+Format 3. The epipolar geometry is not in the graph: the caller computes it in float64 with
 ``mvs2d_contract.sampling.epipolar_sampling`` from the metadata's ``hypotheses`` and
 ``attention_strides``, so that a reduced-precision runtime (bf16, int8) cannot lose it.
 
@@ -13,8 +13,15 @@ each attention stage (``attention_layers`` order, stride s), ``grid_<stage>``
 [B, N, D, H/s, W/s, 2] float32 and ``outside_<stage>`` [B, N, D, H/s, W/s] bool. Outputs:
 ``depth`` [B, 1, H, W] in the depth unit; ``confidence`` [B, 1, H, W] in [0, 1]; ``uncertainty``
 [B, 1, H, W] (depth unit) where the model has the head; then ``matching_logits_<stage>``
-[B, N, D, H/s, W/s] per attention stage. A model with no attention layers (the ``mono``
-ablation) has the ``source`` input only.
+[B, N, D, H/s, W/s] per attention stage; then ``reference_keys_<stage>`` [B, N, c, H/s, W/s] per
+attention stage. A model with no attention layers (the ``mono`` ablation) has the ``source`` input
+only.
+
+The reference keys are all the network takes from the references, and each reference's depend on
+that image alone. A runtime may therefore split the graph there (:func:`split_graph`): one part
+from ``references`` to the keys, one from the keys (and the rest) to the maps; it then computes an
+image's keys once and reuses them while the image serves as a reference again (format 3 adds
+these outputs; format 2 had none).
 
 The matching logits are outputs for the sake of the bf16 path: as an inner tensor, OpenVINO fuses
 the attention's dot product into a bf16 subgraph whose 8-bit logits sharpen or flatten the softmax
@@ -29,12 +36,13 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+import onnx.utils
 from google.protobuf.message import DecodeError
 
 from mvs2d_contract.errors import ContractError
 from mvs2d_contract.sampling import epipolar_sampling
 
-FORMAT_VERSION = "2"
+FORMAT_VERSION = "3"
 OPTIONAL_PROPS = ("working_resolution",)
 """Metadata keys a format-2 file may lack (added after the format; their absence means empty)."""
 SIZE_MULTIPLE = 32
@@ -78,6 +86,11 @@ def output_meaning(name: str) -> str:
     """What one graph output holds."""
     if name in OUTPUT_MEANINGS:
         return OUTPUT_MEANINGS[name]
+    if name.startswith("reference_keys_"):
+        return (
+            "each reference's key map at one attention stage, from that image alone: "
+            "[B, N, c, H/s, W/s]"
+        )
     return (
         "scaled dot products of the source's queries with the reference keys sampled at each "
         "hypothesis, before the softmax over hypotheses: [B, N, D, H/s, W/s]"
@@ -89,6 +102,11 @@ def matching_logits_name(stage: str) -> str:
     return f"matching_logits_{stage}"
 
 
+def reference_keys_name(stage: str) -> str:
+    """The output holding one attention stage's reference keys."""
+    return f"reference_keys_{stage}"
+
+
 def map_outputs(has_uncertainty: bool) -> tuple[str, ...]:
     """The per-pixel maps a model answers: the required ones, then ``uncertainty`` for models
     with the confidence head."""
@@ -96,8 +114,13 @@ def map_outputs(has_uncertainty: bool) -> tuple[str, ...]:
 
 
 def output_names(has_uncertainty: bool, attention_layers: tuple[str, ...]) -> tuple[str, ...]:
-    """The graph's outputs in order: the maps, then each attention stage's matching logits."""
-    return map_outputs(has_uncertainty) + tuple(matching_logits_name(s) for s in attention_layers)
+    """The graph's outputs in order: the maps, then each attention stage's matching logits, then
+    each attention stage's reference keys."""
+    return (
+        map_outputs(has_uncertainty)
+        + tuple(matching_logits_name(s) for s in attention_layers)
+        + tuple(reference_keys_name(s) for s in attention_layers)
+    )
 
 
 @dataclass(frozen=True)
@@ -219,15 +242,59 @@ class ModelMetadata:
         return metadata
 
 
-def read_metadata(path: Path) -> ModelMetadata:
-    """The contract metadata of a model file, parsed from its protobuf (no session is built, no
-    external data is read). Raises :class:`ContractError` where the file is not an ONNX model or
-    its metadata breaks the contract."""
+def load_model(path: Path) -> tuple[onnx.ModelProto, ModelMetadata]:
+    """A model file's graph and its contract metadata. Raises :class:`ContractError` where the
+    file is not an ONNX model or its metadata breaks the contract."""
     try:
-        model = onnx.load(str(path), load_external_data=False)
+        model = onnx.load(str(path))
     except DecodeError as err:
         raise ContractError(f"model file {path} is not a loadable ONNX model: {err}") from err
-    return ModelMetadata.from_props({p.key: p.value for p in model.metadata_props})
+    return model, ModelMetadata.from_props({p.key: p.value for p in model.metadata_props})
+
+
+def read_metadata(path: Path) -> ModelMetadata:
+    """The contract metadata of a model file (as :func:`load_model`; no session is built)."""
+    return load_model(path)[1]
+
+
+@dataclass(frozen=True)
+class SplitGraph:
+    """A model's graph cut at the reference keys (see the module docstring)."""
+
+    keys: onnx.ModelProto
+    """``references`` -> ``reference_keys_<stage>`` per attention stage."""
+    head: onnx.ModelProto
+    """``source``, ``reference_keys_<stage>`` and the sampling inputs -> the maps and the
+    matching logits."""
+
+
+def head_inputs(attention_layers: tuple[str, ...]) -> tuple[str, ...]:
+    """The head's inputs in order: ``source``, each stage's reference keys, the sampling."""
+    sampling = [name for stage in attention_layers for name in sampling_names(stage)]
+    return ("source", *(reference_keys_name(s) for s in attention_layers), *sampling)
+
+
+def split_graph(model: onnx.ModelProto, metadata: ModelMetadata) -> SplitGraph:
+    """Cut a multi-view model at its reference keys; raises :class:`ContractError` for ``mono``
+    (nothing to cut) or where the graph does not separate there."""
+    if not metadata.attention_layers:
+        raise ContractError(f"a {metadata.variant} model has no reference keys to split at")
+    keys = [reference_keys_name(stage) for stage in metadata.attention_layers]
+    maps = [o for o in metadata.outputs if not o.startswith("reference_keys_")]
+    extractor = onnx.utils.Extractor(model)
+    split = SplitGraph(
+        keys=extractor.extract_model(["references"], keys),
+        head=extractor.extract_model(list(head_inputs(metadata.attention_layers)), maps),
+    )
+    for part, graph in (("keys", split.keys), ("head", split.head)):
+        used = {name for node in graph.graph.node for name in node.input}
+        unused = [i.name for i in graph.graph.input if i.name not in used]
+        if unused:
+            raise ContractError(f"the model's {part} part does not use its inputs {unused}")
+    head_needs = {name for node in split.head.graph.node for name in node.input}
+    if "references" in head_needs:
+        raise ContractError("the model's head reads the reference images, not only their keys")
+    return split
 
 
 def check_signature(inputs: dict[str, int], outputs: list[str], metadata: ModelMetadata) -> None:

@@ -21,10 +21,12 @@ import json
 from dataclasses import dataclass
 from functools import cache
 
+import numpy as np
+import onnx
 import onnxruntime as ort
 
 from mvs2d_contract.errors import ContractError
-from mvs2d_contract.onnx_io import ModelMetadata
+from mvs2d_contract.onnx_io import ModelMetadata, split_graph
 
 PROVIDERS: tuple[str, ...] = ("cpu", "openvino")
 PRECISIONS: tuple[str, ...] = ("fp32", "bf16", "int8")
@@ -192,10 +194,11 @@ def session_options(
 
 
 def create_session(
-    model: str, path: ExecutionPath, options: ort.SessionOptions
+    model: str | bytes, path: ExecutionPath, options: ort.SessionOptions
 ) -> ort.InferenceSession:
-    """A session for ``model`` on ``path`` (``options`` from :func:`session_options`, further
-    tuned by the caller); raises :class:`PathUnavailable` where onnxruntime placed it elsewhere."""
+    """A session for ``model`` (a file name, or a serialised graph) on ``path`` (``options``
+    from :func:`session_options`, further tuned by the caller); raises :class:`PathUnavailable`
+    where onnxruntime placed it elsewhere."""
     if path.provider == "cpu":
         session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
     else:
@@ -204,3 +207,44 @@ def create_session(
     if session.get_providers()[0] != expected:
         raise PathUnavailable(f"onnxruntime runs {session.get_providers()}, not {expected}")
     return session
+
+
+@dataclass(frozen=True)
+class ModelSessions:
+    """How a model runs: for a multi-view model, its graph split at the reference keys
+    (``onnx_io.split_graph``) with one session per part; for ``mono``, the whole graph."""
+
+    head: ort.InferenceSession
+    keys: ort.InferenceSession | None
+    """None for a model without references (``mono``)."""
+
+    def reference_keys(self, references: np.ndarray) -> dict[str, np.ndarray]:
+        """``references`` [B, N, 3, H, W] float32 -> ``reference_keys_<stage>`` [B, N, c, h, w]."""
+        if self.keys is None:
+            return {}
+        names = [o.name for o in self.keys.get_outputs()]
+        return dict(zip(names, self.keys.run(names, {"references": references}), strict=True))
+
+    def run(self, outputs: list[str], feed: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """The whole graph's ``outputs`` (maps or matching logits) from its ``feed``
+        (``onnx_io.graph_feed``): the references' keys, then the head."""
+        head = {name: value for name, value in feed.items() if name != "references"}
+        if "references" in feed:
+            head |= self.reference_keys(feed["references"])
+        return self.head.run(outputs, head)
+
+
+def create_sessions(
+    model: onnx.ModelProto,
+    metadata: ModelMetadata,
+    path: ExecutionPath,
+    options: ort.SessionOptions,
+) -> ModelSessions:
+    """The sessions that run ``model`` on ``path`` (see :func:`create_session`)."""
+    if not metadata.attention_layers:
+        return ModelSessions(create_session(model.SerializeToString(), path, options), None)
+    split = split_graph(model, metadata)
+    return ModelSessions(
+        head=create_session(split.head.SerializeToString(), path, options),
+        keys=create_session(split.keys.SerializeToString(), path, options),
+    )

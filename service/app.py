@@ -25,6 +25,7 @@ def create_app(settings: Settings, engine: DepthEngine) -> FastAPI:
     state = ServiceState(settings, engine, Metrics())
     path = engine.choice.path
     state.metrics.execution.labels(path.provider, path.precision).set(1)
+    state.metrics.watch(engine.reference_cache)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

@@ -42,6 +42,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--cache-dir", type=Path, help="OpenVINO compiled-model cache (MVS2D_CACHE_DIR)"
     )
+    parser.add_argument(
+        "--reference-cache-mb",
+        type=float,
+        help="memory for reference keys reused across requests; default 256, 0: none kept "
+        "(MVS2D_REFERENCE_CACHE_MB)",
+    )
     args = parser.parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if v is not None}
     try:
@@ -60,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
                 provider=settings.provider,
                 precision=settings.precision,
                 cache_dir=str(settings.cache_dir) if settings.cache_dir else None,
+                reference_cache_mb=settings.reference_cache_mb,
             ),
         )
     except PathUnavailable as err:  # asked for a provider/precision this machine cannot give

@@ -4,15 +4,22 @@
 poses in either convention, and returns depth and confidence at the source image's size. The
 steps are exposed separately (``prepare``, ``infer``, ``finish``) so that a server can batch the
 inference of requests of the same shape.
+
+A multi-view model runs as two sessions, split at the reference keys (``mvs2d_contract.onnx_io``):
+each reference image's keys are computed once and kept in a bounded cache
+(``service.reference_cache``), so an image that serves as a reference again costs only its
+attention.
 """
 
 import hashlib
+import itertools
 import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import onnx
 import onnxruntime as ort
 from onnxruntime.capi.onnxruntime_pybind11_state import (
     Fail,
@@ -33,12 +40,19 @@ from mvs2d_contract import (
 from mvs2d_contract.onnx_io import (
     DEPTH_UNITS,
     check_signature,
-    graph_feed,
+    head_inputs,
+    load_model,
     map_outputs,
-    read_metadata,
+    sampling_feed,
 )
 from mvs2d_contract.poses import Axes, PoseConvention
-from mvs2d_contract.runtime import PathChoice, choose_path, create_session, session_options
+from mvs2d_contract.runtime import (
+    ModelSessions,
+    PathChoice,
+    choose_path,
+    create_sessions,
+    session_options,
+)
 from service.preprocess import (
     check_working_resolution,
     checked_image,
@@ -46,6 +60,7 @@ from service.preprocess import (
     resize_output,
     write_view,
 )
+from service.reference_cache import ReferenceKeyCache, ReferenceKeys, image_digest
 
 GRAPH_OPTIMIZATION = {
     "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
@@ -79,6 +94,9 @@ class EngineOptions:
     """``auto``, ``fp32``, ``bf16`` or ``int8``."""
     cache_dir: str | None = None
     """OpenVINO's compiled-model cache: a restart with the same model skips compilation."""
+    reference_cache_mb: float = 256.0
+    """Memory for reference keys kept between requests (``service.reference_cache``); 0: none
+    kept, every reference is computed."""
 
 
 @dataclass(frozen=True)
@@ -108,6 +126,12 @@ class PreparedInput:
     """One request at the working resolution, batch axis of 1, plus what ``finish`` needs."""
 
     feed: dict[str, np.ndarray]
+    """The head's inputs but the reference keys: ``source`` and the sampling grids and masks."""
+    references: list[ReferenceKeys | np.ndarray]
+    """Per reference: its keys where the cache held them when the request was prepared, else
+    its image [3, H, W] float32 at the working resolution (its keys are computed in ``infer``)."""
+    reference_digests: list[bytes]
+    """One per reference (``service.reference_cache.image_digest``)."""
     source_size: tuple[int, int]
     working_resolution: tuple[int, int]
     depth_scale: float
@@ -141,24 +165,34 @@ class DepthEngine:
         self.path = Path(model_path)
         if not self.path.is_file():
             raise ContractError(f"model file {self.path} does not exist")
-        self.metadata = read_metadata(self.path)
+        model, self.metadata = load_model(self.path)
+        graph = model.graph
+        ranks = {i.name: len(i.type.tensor_type.shape.dim) for i in graph.input}
+        check_signature(ranks, [o.name for o in graph.output], self.metadata)
         self.choice: PathChoice = choose_path(
             self.metadata, self.options.provider, self.options.precision
         )
         try:
-            self.session = self._session()
+            self.sessions: ModelSessions = self._sessions(model)
         except (Fail, InvalidGraph, InvalidProtobuf, RuntimeException) as err:
             raise ContractError(
                 f"model file {self.path} does not load on {self.choice.path}: {err}"
             ) from err
-        ranks = {i.name: len(i.shape) for i in self.session.get_inputs()}
-        check_signature(ranks, [o.name for o in self.session.get_outputs()], self.metadata)
+        del model
         self.output_names = list(map_outputs("uncertainty" in self.metadata.outputs))
         """The outputs fetched: the maps (not the matching logits)."""
-        self.input_names = list(ranks)
+        self.input_names = (
+            list(head_inputs(self.metadata.attention_layers)) if self.multi_view else ["source"]
+        )
+        """The head session's inputs, in order."""
         self.model_id = f"{self.metadata.variant}-{_sha256(self.path)[:12]}"
+        self.reference_cache = ReferenceKeyCache(int(self.options.reference_cache_mb * 2**20))
+        self._unnamed = itertools.count()
+        """Names of references while the cache keeps nothing (unique, so a batch never merges
+        two)."""
         if self.options.warmup:
             self.warm_up()
+            self.reference_cache.clear()
 
     @property
     def path_name(self) -> str:
@@ -169,7 +203,7 @@ class DepthEngine:
     def multi_view(self) -> bool:
         return bool(self.metadata.attention_layers)
 
-    def _session(self) -> ort.InferenceSession:
+    def _sessions(self, model: onnx.ModelProto) -> ModelSessions:
         o = self.options
         if o.graph_optimization not in GRAPH_OPTIMIZATION:
             raise ValueError(f"graph_optimization must be one of {list(GRAPH_OPTIMIZATION)}")
@@ -182,7 +216,7 @@ class DepthEngine:
         settings.inter_op_num_threads = o.inter_op_threads
         settings.graph_optimization_level = GRAPH_OPTIMIZATION[o.graph_optimization]
         settings.execution_mode = EXECUTION_MODE[o.execution_mode]
-        return create_session(str(self.path), self.choice.path, settings)
+        return create_sessions(model, self.metadata, self.choice.path, settings)
 
     def warm_up(self) -> None:
         """One inference at the default working size, so the first request pays no start-up
@@ -227,23 +261,38 @@ class DepthEngine:
                 source_size, int(np.prod(self.metadata.default_resolution))
             )
         )
-        stacked = np.empty((views, 3, *size), dtype=np.float32)
-        for (image, white), out in zip(checked, stacked, strict=True):
-            write_view(image, white, out)
+        source_view = np.empty((1, 3, *size), dtype=np.float32)
+        write_view(*checked[0], source_view[0])
+        digests, reference_inputs = [], []
+        keeps = self.reference_cache.keeps
+        for image, white in checked[1:] if self.multi_view else ():
+            # Without a cache a reference needs no digest, only a name no other one has.
+            name = image_digest(image, white, size) if keeps else next(self._unnamed).to_bytes(8)
+            digests.append(name)
+            held = self.reference_cache.get(name) if keeps else None
+            if held is None:
+                held = np.empty((3, *size), dtype=np.float32)
+                write_view(image, white, held)
+            reference_inputs.append(held)
         k_resized = [
             scale_intrinsics(kv, image.shape[:2], size)
             for (image, _), kv in zip(checked, k, strict=True)
         ]
         images_done = time.perf_counter()
-        feed = graph_feed(
-            self.metadata,
-            stacked[None, 0],
-            stacked[None, 1:],
-            np.stack(k_resized)[None],
-            ref_from_source(world_to_camera)[None],
-        )
+        feed = {"source": source_view}
+        if self.multi_view:
+            feed |= sampling_feed(
+                self.metadata.attention_layers,
+                self.metadata.attention_strides,
+                self.metadata.hypotheses,
+                np.stack(k_resized)[None],
+                ref_from_source(world_to_camera)[None],
+                size,
+            )
         return PreparedInput(
             feed=feed,
+            references=reference_inputs,
+            reference_digests=digests,
             source_size=source_size,
             working_resolution=size,
             depth_scale=1.0 / (per_metre * query.unit_scale),
@@ -254,22 +303,55 @@ class DepthEngine:
         )
 
     def infer(self, batch: list[PreparedInput]) -> list[dict[str, np.ndarray]]:
-        """Run one session call over requests with the same ``shape_key``; per-request outputs."""
-        keys = {item.shape_key for item in batch}
-        if len(keys) != 1:
-            raise ValueError(f"a batch must share one input shape, got {sorted(keys)}")
+        """Run one head session call over requests with the same ``shape_key`` (after the keys
+        of the references not in the cache); per-request outputs."""
+        shapes = {item.shape_key for item in batch}
+        if len(shapes) != 1:
+            raise ValueError(f"a batch must share one input shape, got {sorted(shapes)}")
         started = time.perf_counter()
+        keys = self._reference_keys(batch)
+        keys_done = time.perf_counter()
         feed = {
-            name: np.concatenate([item.feed[name] for item in batch]) for name in self.input_names
+            name: np.concatenate(
+                [
+                    item.feed[name]
+                    if name in item.feed
+                    else np.stack([keys[d][name] for d in item.reference_digests])[None]
+                    for item in batch
+                ]
+            )
+            for name in self.input_names
         }
-        outputs = self.session.run(self.output_names, feed)
-        elapsed = time.perf_counter() - started
+        outputs = self.sessions.head.run(self.output_names, feed)
+        done = time.perf_counter()
         for item in batch:
-            item.timings["inference"] = elapsed
+            if self.multi_view:
+                item.timings["reference_keys"] = keys_done - started
+            item.timings["inference"] = done - keys_done
         return [
             {name: out[i, 0] for name, out in zip(self.output_names, outputs, strict=True)}
             for i in range(len(batch))
         ]
+
+    def _reference_keys(self, batch: list[PreparedInput]) -> dict[bytes, ReferenceKeys]:
+        """The keys of every reference in ``batch`` by digest: those found when the requests
+        were prepared, the others computed in one keys session call (and cached)."""
+        found: dict[bytes, ReferenceKeys] = {}
+        missing: dict[bytes, np.ndarray] = {}
+        for item in batch:
+            for digest, held in zip(item.reference_digests, item.references, strict=True):
+                if isinstance(held, dict):
+                    found[digest] = held
+                else:
+                    missing[digest] = held
+        for digest in found:
+            missing.pop(digest, None)
+        if missing:
+            computed = self.sessions.reference_keys(np.stack(list(missing.values()))[None])
+            for index, digest in enumerate(missing):
+                found[digest] = {name: value[0, index].copy() for name, value in computed.items()}
+                self.reference_cache.put(digest, found[digest])
+        return found
 
     def finish(self, item: PreparedInput, outputs: dict[str, np.ndarray]) -> DepthMaps:
         """Back to the source size and the caller's units."""

@@ -7,6 +7,10 @@ import time
 import uuid
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+from prometheus_client.registry import Collector
+
+from service.reference_cache import ReferenceKeyCache
 
 LATENCY_BUCKETS = (0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2, 4, 8, 16, 32)
 
@@ -31,7 +35,7 @@ class Metrics:
         )
         self.stage = Histogram(
             "mvs2d_stage_seconds",
-            "Time per stage of /depth: queue, preprocess, inference, postprocess",
+            "Time per stage of /depth: queue, preprocess, geometry, reference_keys, inference, postprocess",
             ["stage"],
             buckets=LATENCY_BUCKETS,
             registry=self.registry,
@@ -57,6 +61,32 @@ class Metrics:
         )
         self.queue_depth = Gauge(
             "mvs2d_queue_depth", "Requests waiting for inference", registry=self.registry
+        )
+
+    def watch(self, cache: ReferenceKeyCache) -> None:
+        """Report ``cache``'s counts and size at every scrape."""
+        self.registry.register(ReferenceCacheCollector(cache))
+
+
+class ReferenceCacheCollector(Collector):
+    """``mvs2d_reference_keys_total{source="cache"|"computed"}`` and the cache's bytes."""
+
+    def __init__(self, cache: ReferenceKeyCache) -> None:
+        self.cache = cache
+
+    def collect(self):
+        keys = CounterMetricFamily(
+            "mvs2d_reference_keys",
+            "Reference images' keys, by where they came from: cache (reused) or computed",
+            labels=["source"],
+        )
+        keys.add_metric(["cache"], self.cache.hits)
+        keys.add_metric(["computed"], self.cache.computed)
+        yield keys
+        yield GaugeMetricFamily(
+            "mvs2d_reference_cache_bytes",
+            f"Bytes of reference keys held (bound {self.cache.max_bytes})",
+            value=self.cache.bytes,
         )
 
 

@@ -14,7 +14,7 @@ from service.queue import ClientDisconnected, QueueFull
 from service.schemas import DepthOptions
 from service.state import ServiceState
 
-STAGES = ("queue", "preprocess", "geometry", "inference", "postprocess")
+STAGES = ("queue", "preprocess", "geometry", "reference_keys", "inference", "postprocess")
 
 
 @dataclass

@@ -44,4 +44,9 @@ class Settings(BaseSettings):
         description="auto: the fastest precision validated for this model on this CPU",
     )
     cache_dir: Path | None = Field(None, description="OpenVINO compiled-model cache directory")
+    reference_cache_mb: float = Field(
+        256.0,
+        ge=0,
+        description="memory for reference images' keys reused across requests (0: none kept)",
+    )
     drain_seconds: float = Field(30.0, ge=0, description="on SIGTERM, time for in-flight requests")

@@ -101,7 +101,13 @@ def test_any_image_size_comes_back_at_that_size(engine: DepthEngine, frames: dic
     assert result.depth.shape == (500, 741) and result.confidence.shape == (500, 741)
     assert result.working_resolution[0] % 32 == 0 and result.working_resolution[1] % 32 == 0
     assert np.isfinite(result.depth).all()
-    assert set(result.timings) == {"preprocess", "geometry", "inference", "postprocess"}
+    assert set(result.timings) == {
+        "preprocess",
+        "geometry",
+        "reference_keys",
+        "inference",
+        "postprocess",
+    }
 
 
 def test_bad_inputs_name_the_field(engine: DepthEngine, frames: dict) -> None:

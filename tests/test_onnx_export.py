@@ -88,6 +88,7 @@ def test_graph_contract(exported_models) -> None:
         "confidence",
         "uncertainty",
         "matching_logits_layer2",
+        "reference_keys_layer2",
     ]
     dims = {
         i.name: [d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim]
@@ -105,7 +106,16 @@ def test_graph_contract(exported_models) -> None:
         metadata.num_hypotheses,
         metadata.trained_views,
     ) == ("dtu", "mm", 96, 5)
-    assert metadata.outputs == ("depth", "confidence", "uncertainty", "matching_logits_layer2")
+    assert metadata.outputs == (
+        "depth",
+        "confidence",
+        "uncertainty",
+        "matching_logits_layer2",
+        "reference_keys_layer2",
+    )
+    keys = next(o for o in graph.graph.output if o.name == "reference_keys_layer2")
+    key_dims = [d.dim_param or d.dim_value for d in keys.type.tensor_type.shape.dim]
+    assert key_dims == ["batch", "references", 32, "height_8", "width_8"]
 
 
 def test_metadata_is_validated() -> None:
@@ -120,7 +130,7 @@ def test_metadata_is_validated() -> None:
         (192, 256),
         "synthetic",
         "w",
-        ("depth", "confidence", "matching_logits_layer2"),
+        ("depth", "confidence", "matching_logits_layer2", "reference_keys_layer2"),
         (8,),
         tuple(range(1, 33)),
     ).to_props()
@@ -131,8 +141,9 @@ def test_metadata_is_validated() -> None:
         ModelMetadata.from_props(dict(good, format_version="9"))
     with pytest.raises(ContractError, match="depth_unit 'ft'"):
         ModelMetadata.from_props(dict(good, depth_unit="ft"))
-    with pytest.raises(ContractError, match="format_version is '1'.*re-export"):
-        ModelMetadata.from_props(dict(good, format_version="1"))
+    for older in ("1", "2"):  # format 2 had no reference keys to split the graph at
+        with pytest.raises(ContractError, match=f"format_version is '{older}'.*re-export"):
+            ModelMetadata.from_props(dict(good, format_version=older))
     with pytest.raises(ContractError, match="lists 2 hypotheses, not 32"):
         ModelMetadata.from_props(dict(good, hypotheses="[1.0, 2.0]"))
     with pytest.raises(ContractError, match="attention_strides do not match"):
@@ -203,7 +214,7 @@ def test_export_command_on_our_checkpoint(tmp_path: Path, capsys) -> None:
     assert (metadata.weights, metadata.depth_unit, metadata.outputs) == (
         "formula",
         "mm",
-        ("depth", "confidence", "uncertainty", "matching_logits_layer2"),
+        ("depth", "confidence", "uncertainty", "matching_logits_layer2", "reference_keys_layer2"),
     )
 
 

@@ -136,8 +136,14 @@ def test_model_health_and_metrics(server) -> None:
         "mvs2d_stage_seconds_bucket",
         "mvs2d_batch_size_bucket",
         "mvs2d_queue_depth",
+        "mvs2d_reference_cache_bytes",
     ):
         assert name in text
+    reused = reference_keys_counts(text)["cache"]
+    again = httpx.post(f"{url}/depth", **multipart(jpeg_bytes(), metadata()), timeout=60)
+    assert again.status_code == 200  # the same references: their keys come from the cache
+    assert reference_keys_counts(httpx.get(f"{url}/metrics").text)["cache"] == reused + 2
+
     assert 'stage="inference"' in text
     assert "/openapi.json" in httpx.get(f"{url}/docs").text
 
@@ -151,6 +157,16 @@ def png_header_only(width: int, height: int) -> bytes:
         + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
     )
     return b"\x89PNG\r\n\x1a\n" + chunk
+
+
+def reference_keys_counts(metrics: str) -> dict[str, float]:
+    """``mvs2d_reference_keys_total`` by source, from a /metrics page."""
+    counts = {}
+    for line in metrics.splitlines():
+        if line.startswith("mvs2d_reference_keys_total{"):
+            source = line.split('source="')[1].split('"')[0]
+            counts[source] = float(line.rsplit(" ", 1)[1])
+    return counts
 
 
 def bad_requests() -> list[tuple[str, dict, int, str]]:

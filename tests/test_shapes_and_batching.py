@@ -18,7 +18,13 @@ def test_two_scenes_in_one_batch_equal_each_alone(model: torch.nn.Module) -> Non
     with torch.inference_mode():
         together = model(*batched)
         alone = [model(*a), model(*b)]
-    assert set(together) == {"depth", "depth_coarse", "confidence", "matching_logits_layer2"}
+    assert set(together) == {
+        "depth",
+        "depth_coarse",
+        "confidence",
+        "matching_logits_layer2",
+        "reference_keys_layer2",
+    }
     # Batched convolutions take other kernels: equal up to float32 noise, which these weights
     # amplify (the fixture measures ~3e-5 on depths of a few metres; here depths reach ~40).
     for key, value in together.items():

@@ -1,0 +1,118 @@
+"""What the reference-key cache buys a scan: frames sent in order, each with its nearest frames as
+references, with the cache on and off, side by side in one run.
+
+    python benchmarks/reference_cache.py [--model M.onnx] [--frames 16] [--path auto]
+
+Each frame is a 640x480 request (distinct random images, cameras 5 cm apart on a line) whose
+references are the frames nearest in order (i-1, i+1, i-2, ...; at the ends, the next nearest).
+With the cache, a frame costs its source, the attention over its references and the keys of the
+one reference not seen before; without it, every reference runs the feature extractor. Prints
+the CPU first; seconds are the mean per frame over the whole sequence (cold cache at its start).
+Not part of CI (this machine is noisy: compare numbers within one run only).
+"""
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "benchmarks")]
+
+from execution_paths import cpu_line  # noqa: E402
+
+from model_export.validation import HIGH_RESOLUTION  # noqa: E402
+from service.engine import DepthEngine, DepthQuery, EngineOptions  # noqa: E402
+from service.reference_cache import ReferenceKeyCache  # noqa: E402
+from service.settings import BUNDLED_MODEL  # noqa: E402
+
+REFERENCES = (2, 6)
+CACHE_MB = (0.0, 256.0)
+
+
+def scan(frames: int, seed: int = 0) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """``frames`` 640x480 RGB uint8 images (what the server decodes a PNG or JPEG to), one K
+    [3, 3] and world-to-camera poses [F, 4, 4]."""
+    rng = np.random.default_rng(seed)
+    images = [rng.integers(0, 256, (480, 640, 3), dtype=np.uint8) for _ in range(frames)]
+    k = np.array([[576.0, 0, 320], [0, 576.0, 240], [0, 0, 1]])
+    poses = np.repeat(np.eye(4)[None], frames, 0)
+    poses[:, 0, 3] = -0.05 * np.arange(frames)
+    return images, k, poses
+
+
+def neighbours(index: int, frames: int, count: int) -> list[int]:
+    """The ``count`` frames nearest ``index`` in order, nearer first (before after, at a tie)."""
+    others = sorted((i for i in range(frames) if i != index), key=lambda i: (abs(i - index), i))
+    return others[:count]
+
+
+def frame_query(frames: int, index: int, refs: int, size: tuple[int, int]) -> DepthQuery:
+    """Frame ``index`` of a ``frames``-frame scan with its ``refs`` nearest frames."""
+    images, k, poses = scan(frames)
+    chosen = neighbours(index, frames, refs)
+    return DepthQuery(
+        images[index],
+        [images[i] for i in chosen],
+        k,
+        poses[[index, *chosen]],
+        "world_to_camera",
+        working_resolution=size,
+    )
+
+
+def seconds_per_frame(
+    engine: DepthEngine, cache_mb: float, frames: int, refs: int, size: tuple[int, int]
+) -> float:
+    """Mean seconds of ``engine.estimate`` per frame over one scan, with an empty cache of
+    ``cache_mb`` at its start."""
+    queries = [frame_query(frames, index, refs, size) for index in range(frames)]
+    engine.reference_cache = ReferenceKeyCache(int(cache_mb * 2**20))
+    times = []
+    for query in queries:
+        started = time.perf_counter()
+        engine.estimate(query)
+        times.append(time.perf_counter() - started)
+    return statistics.mean(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--model", type=Path, default=BUNDLED_MODEL)
+    parser.add_argument("--frames", type=int, default=16)
+    parser.add_argument("--rounds", type=int, default=3, help="scans per setting; best kept")
+    parser.add_argument("--path", default="auto", help="provider/precision, or auto")
+    args = parser.parse_args()
+    provider, precision = ("auto", "auto") if args.path == "auto" else args.path.split("/")
+    print(cpu_line())
+    engine = DepthEngine(args.model, EngineOptions(provider=provider, precision=precision))
+    print(
+        f"\n## a {args.frames}-frame scan of 640x480 requests on {engine.path_name}, 2 threads: "
+        f"mean seconds per frame, best of {args.rounds} rounds (settings interleaved, one engine)"
+    )
+    print("| working size | refs | cache | s/frame | FPS | 6/2-ref FPS | cache speed-up |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for size in (engine.metadata.default_resolution, HIGH_RESOLUTION):
+        engine.estimate(frame_query(3, 1, 2, size))  # compiles this size, untimed
+        best: dict[tuple[int, float], float] = {}
+        for _ in range(args.rounds):
+            for refs in REFERENCES:
+                for cache_mb in CACHE_MB:
+                    seconds = seconds_per_frame(engine, cache_mb, args.frames, refs, size)
+                    best[refs, cache_mb] = min(best.get((refs, cache_mb), seconds), seconds)
+        for cache_mb in CACHE_MB:
+            for refs in REFERENCES:
+                seconds = best[refs, cache_mb]
+                print(
+                    f"| {size[0]}x{size[1]} | {refs} | {'on' if cache_mb else 'off'} | "
+                    f"{seconds:.3f} | {1 / seconds:.2f} | "
+                    f"{best[REFERENCES[0], cache_mb] / seconds:.2f} | "
+                    f"{best[refs, CACHE_MB[0]] / seconds:.2f}x |"
+                )
+
+
+if __name__ == "__main__":
+    main()
