@@ -61,6 +61,9 @@ def main() -> None:
     names = [line.split("==")[0].lower() for line in packages.splitlines() if "==" in line]
     assert "torch" not in names and "onnxruntime" in names, names
     port = free_port()
+    # The host sees the container's processes, so it stops the server by its command line:
+    # a signal to `buildah run` does not reach it.
+    serve = f"mvs2d-serve --port {port}"
     started = time.monotonic()
     server = subprocess.Popen(
         [
@@ -68,7 +71,7 @@ def main() -> None:
             "-t",
             args.tag,
             "--run",
-            f"MVS2D_PORT={port} MVS2D_THREADS=2 timeout 600 mvs2d-serve",
+            f"MVS2D_THREADS=2 timeout 600 {serve}",
             str(ROOT),
         ],
         cwd=ROOT,
@@ -96,8 +99,12 @@ def main() -> None:
             in_image = time.perf_counter() - t0
             model = client.model()
     finally:
-        server.terminate()
+        subprocess.run(["pkill", "-TERM", "-f", serve], check=False)
         server.wait(timeout=60)
+    deadline = time.monotonic() + 30  # the server drains, then exits
+    while left := subprocess.run(["pgrep", "-f", serve], capture_output=True).stdout.split():
+        assert time.monotonic() < deadline, f"the server in the image still runs: pids {left}"
+        time.sleep(0.5)
     engine = DepthEngine(BUNDLED_MODEL)
     images = [cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in paths]
     t0 = time.perf_counter()
@@ -113,7 +120,8 @@ def main() -> None:
     )
     print(f"cold start to /readyz: {cold_start:.1f} s (buildah run, includes container start)")
     print(
-        f"one 480x640 N=2 request through the SDK: {in_image:.3f} s in the image, {outside:.3f} s in-process outside"
+        f"one 640x480 request with 2 references (default working resolution) through the SDK: "
+        f"{in_image:.3f} s in the image, {outside:.3f} s in-process outside"
     )
     print(f"max |depth in image - in-process depth| = {difference:.2e}")
     assert difference < 1e-4
