@@ -80,7 +80,11 @@ class DepthJSONResponse(BaseModel):
     units: dict[str, str]
     model: ModelIdentity
     working_resolution: list[int]
-    timings_ms: dict[str, float] = Field(description="decode, queue, inference and encode")
+    timings_ms: dict[str, float] = Field(
+        description="milliseconds per stage: decode, preprocess, geometry, queue, reference_keys "
+        "(the keys of references not in the cache, for the whole batch), inference, "
+        "postprocess, encode"
+    )
     warnings: list[str] = Field(
         description="anything the service changed or ignored in the request"
     )
