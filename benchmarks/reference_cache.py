@@ -1,13 +1,14 @@
 """What the reference-key cache buys a scan: frames sent in order, each with its nearest frames as
 references, with the cache on and off, side by side in one run.
 
-    python benchmarks/reference_cache.py [--model M.onnx] [--frames 16] [--path auto]
+    python benchmarks/reference_cache.py [--model M.onnx] [--frames 16] [--rounds 3] [--path auto]
 
 Each frame is a 640x480 request (distinct random images, cameras 5 cm apart on a line) whose
 references are the frames nearest in order (i-1, i+1, i-2, ...; at the ends, the next nearest).
 With the cache, a frame costs its source, the attention over its references and the keys of the
 one reference not seen before; without it, every reference runs the feature extractor. Prints
-the CPU first; seconds are the mean per frame over the whole sequence (cold cache at its start).
+the CPU first; seconds are the mean per frame over the whole sequence (cold cache at its start);
+then what one more reference adds to each engine stage.
 Not part of CI (this machine is noisy: compare numbers within one run only).
 """
 
@@ -66,17 +67,18 @@ def frame_query(frames: int, index: int, refs: int, size: tuple[int, int]) -> De
 
 def seconds_per_frame(
     engine: DepthEngine, cache_mb: float, frames: int, refs: int, size: tuple[int, int]
-) -> float:
-    """Mean seconds of ``engine.estimate`` per frame over one scan, with an empty cache of
-    ``cache_mb`` at its start."""
+) -> dict[str, float]:
+    """Mean seconds per frame over one scan, with an empty cache of ``cache_mb`` at its start:
+    ``total`` (``engine.estimate``) and each of the engine's stages."""
     queries = [frame_query(frames, index, refs, size) for index in range(frames)]
     engine.reference_cache = ReferenceKeyCache(int(cache_mb * 2**20))
-    times = []
+    times: dict[str, list[float]] = {}
     for query in queries:
         started = time.perf_counter()
-        engine.estimate(query)
-        times.append(time.perf_counter() - started)
-    return statistics.mean(times)
+        maps = engine.estimate(query)
+        for stage, seconds in (maps.timings | {"total": time.perf_counter() - started}).items():
+            times.setdefault(stage, []).append(seconds)
+    return {stage: statistics.mean(values) for stage, values in times.items()}
 
 
 def main() -> None:
@@ -95,23 +97,46 @@ def main() -> None:
     )
     print("| working size | refs | cache | s/frame | FPS | 6/2-ref FPS | cache speed-up |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
+    stages: dict[tuple[int, int], dict] = {}
     for size in (engine.metadata.default_resolution, HIGH_RESOLUTION):
         engine.estimate(frame_query(3, 1, 2, size))  # compiles this size, untimed
-        best: dict[tuple[int, float], float] = {}
+        best: dict[tuple[int, float], dict[str, float]] = {}
         for _ in range(args.rounds):
             for refs in REFERENCES:
                 for cache_mb in CACHE_MB:
-                    seconds = seconds_per_frame(engine, cache_mb, args.frames, refs, size)
-                    best[refs, cache_mb] = min(best.get((refs, cache_mb), seconds), seconds)
+                    measured = seconds_per_frame(engine, cache_mb, args.frames, refs, size)
+                    kept = best.get((refs, cache_mb))
+                    if kept is None or measured["total"] < kept["total"]:
+                        best[refs, cache_mb] = measured
+        stages[size] = best
         for cache_mb in CACHE_MB:
             for refs in REFERENCES:
-                seconds = best[refs, cache_mb]
+                seconds = best[refs, cache_mb]["total"]
                 print(
                     f"| {size[0]}x{size[1]} | {refs} | {'on' if cache_mb else 'off'} | "
                     f"{seconds:.3f} | {1 / seconds:.2f} | "
-                    f"{best[REFERENCES[0], cache_mb] / seconds:.2f} | "
-                    f"{best[refs, CACHE_MB[0]] / seconds:.2f}x |"
+                    f"{best[REFERENCES[0], cache_mb]['total'] / seconds:.2f} | "
+                    f"{best[refs, CACHE_MB[0]]['total'] / seconds:.2f}x |"
                 )
+    print_extra_reference_cost(stages)
+
+
+def print_extra_reference_cost(stages: dict) -> None:
+    """Milliseconds one more reference adds to each stage, from the 2- and 6-reference scans."""
+    extra = REFERENCES[1] - REFERENCES[0]
+    names = ("preprocess", "geometry", "reference_keys", "inference", "total")
+    print(f"\n## what one more reference costs, ms per frame (from {REFERENCES} references)")
+    print("| working size | cache | " + " | ".join(names) + " |")
+    print("| --- | --- | " + " | ".join("---" for _ in names) + " |")
+    for size, best in stages.items():
+        for cache_mb in CACHE_MB:
+            few, many = best[REFERENCES[0], cache_mb], best[REFERENCES[1], cache_mb]
+            costs = [(many[n] - few[n]) / extra * 1000 for n in names]
+            print(
+                f"| {size[0]}x{size[1]} | {'on' if cache_mb else 'off'} | "
+                + " | ".join(f"{c:.1f}" for c in costs)
+                + " |"
+            )
 
 
 if __name__ == "__main__":
