@@ -52,6 +52,8 @@ REQUIRED_OUTPUTS: tuple[str, ...] = ("depth", "confidence")
 OPTIONAL_OUTPUTS: tuple[str, ...] = ("uncertainty",)
 DEPTH_UNITS: dict[str, float] = {"m": 1.0, "mm": 1000.0}
 """Depth unit -> units per metre."""
+REFERENCE_KEYS_PREFIX = "reference_keys_"
+"""Outputs named so hold the references' keys, one per attention stage."""
 QUANTIZATIONS: tuple[str, ...] = ("none", "int8")
 """How the file stores its arithmetic: ``none`` (float32 compute) or ``int8`` (QDQ)."""
 
@@ -86,7 +88,7 @@ def output_meaning(name: str) -> str:
     """What one graph output holds."""
     if name in OUTPUT_MEANINGS:
         return OUTPUT_MEANINGS[name]
-    if name.startswith("reference_keys_"):
+    if name.startswith(REFERENCE_KEYS_PREFIX):
         return (
             "each reference's key map at one attention stage, from that image alone: "
             "[B, N, c, H/s, W/s]"
@@ -104,7 +106,7 @@ def matching_logits_name(stage: str) -> str:
 
 def reference_keys_name(stage: str) -> str:
     """The output holding one attention stage's reference keys."""
-    return f"reference_keys_{stage}"
+    return f"{REFERENCE_KEYS_PREFIX}{stage}"
 
 
 def map_outputs(has_uncertainty: bool) -> tuple[str, ...]:
@@ -280,7 +282,7 @@ def split_graph(model: onnx.ModelProto, metadata: ModelMetadata) -> SplitGraph:
     if not metadata.attention_layers:
         raise ContractError(f"a {metadata.variant} model has no reference keys to split at")
     keys = [reference_keys_name(stage) for stage in metadata.attention_layers]
-    maps = [o for o in metadata.outputs if not o.startswith("reference_keys_")]
+    maps = [o for o in metadata.outputs if not o.startswith(REFERENCE_KEYS_PREFIX)]
     extractor = onnx.utils.Extractor(model)
     split = SplitGraph(
         keys=extractor.extract_model(["references"], keys),
