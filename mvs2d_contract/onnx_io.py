@@ -244,11 +244,12 @@ class ModelMetadata:
         return metadata
 
 
-def load_model(path: Path) -> tuple[onnx.ModelProto, ModelMetadata]:
-    """A model file's graph and its contract metadata. Raises :class:`ContractError` where the
-    file is not an ONNX model or its metadata breaks the contract."""
+def load_model(path: Path, data: bytes | None = None) -> tuple[onnx.ModelProto, ModelMetadata]:
+    """A model file's graph and its contract metadata (``data``: the file's bytes, where the
+    caller has read them already). Raises :class:`ContractError` where the file is not an ONNX
+    model or its metadata breaks the contract."""
     try:
-        model = onnx.load(str(path))
+        model = onnx.load_model_from_string(Path(path).read_bytes() if data is None else data)
     except DecodeError as err:
         raise ContractError(f"model file {path} is not a loadable ONNX model: {err}") from err
     return model, ModelMetadata.from_props({p.key: p.value for p in model.metadata_props})

@@ -165,7 +165,8 @@ class DepthEngine:
         self.path = Path(model_path)
         if not self.path.is_file():
             raise ContractError(f"model file {self.path} does not exist")
-        model, self.metadata = load_model(self.path)
+        data = self.path.read_bytes()  # read once: parsed here, hashed for the model id
+        model, self.metadata = load_model(self.path, data)
         graph = model.graph
         ranks = {i.name: len(i.type.tensor_type.shape.dim) for i in graph.input}
         check_signature(ranks, [o.name for o in graph.output], self.metadata)
@@ -185,7 +186,8 @@ class DepthEngine:
             list(head_inputs(self.metadata.attention_layers)) if self.multi_view else ["source"]
         )
         """The head session's inputs, in order."""
-        self.model_id = f"{self.metadata.variant}-{_sha256(self.path)[:12]}"
+        self.model_id = f"{self.metadata.variant}-{hashlib.sha256(data).hexdigest()[:12]}"
+        del data
         self.reference_cache = ReferenceKeyCache(int(self.options.reference_cache_mb * 2**20))
         self._unnamed = itertools.count()
         """Names of references while the cache keeps nothing (unique, so a batch never merges
@@ -373,11 +375,3 @@ class DepthEngine:
         """Depth of one request: :meth:`prepare`, :meth:`infer`, :meth:`finish`."""
         item = self.prepare(query)
         return self.finish(item, self.infer([item])[0])
-
-
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
