@@ -3,9 +3,9 @@ an image that serves as a reference again (the neighbouring frames of a scan) is
 the feature extractor again.
 
 Keys depend on the image alone (``mvs2d_contract.onnx_io``, format 3), so an entry is found by a
-digest of the decoded image and the working resolution it was resized to; the engine adds its
-model id. Reusing an entry gives the same keys the engine would compute again, to the rounding of
-the batch they were first computed in.
+digest of the decoded image and the working resolution it was resized to (each engine has its
+own cache, so an entry never meets another model's keys). Reusing an entry gives the same keys
+the engine would compute again, to the rounding of the batch they were first computed in.
 """
 
 import hashlib
