@@ -46,7 +46,8 @@ VERIFY_CASES: tuple[tuple[int, int, int], ...] = (
 )
 """(references, height, width) of the self-check scenes."""
 VERIFY_TOLERANCE = 1e-3
-"""Max |onnxruntime - torch| allowed for depth and uncertainty, relative to the depth range."""
+"""Max |onnxruntime - torch| allowed for every output but confidence, relative to its scale: the
+depth range for depth and uncertainty, the largest |value| for matching logits and reference keys."""
 CONFIDENCE_TOLERANCE = 1e-3
 CONFIDENCE_OUTLIERS = 0.01
 """Confidence may differ by more than CONFIDENCE_TOLERANCE on at most this fraction of pixels.
@@ -200,8 +201,8 @@ def export_onnx(
 
 
 def verify_onnx(model: MVS2D, path: Path, threads: int = 0) -> float:
-    """Max |onnxruntime - torch| of depth (and uncertainty) over :data:`VERIFY_CASES`, relative
-    to the depth range.
+    """Worst max |onnxruntime - torch| over :data:`VERIFY_CASES` and the outputs other than
+    confidence, each relative to its own scale (:func:`_output_scale`).
 
     Raises RuntimeError past :data:`VERIFY_TOLERANCE`, or where confidence differs by more than
     :data:`CONFIDENCE_TOLERANCE` on more than :data:`CONFIDENCE_OUTLIERS` of the pixels.
@@ -223,11 +224,17 @@ def verify_onnx(model: MVS2D, path: Path, threads: int = 0) -> float:
             theirs = model(*(torch.from_numpy(x) for x in inputs))
         for name, value in zip(names, ours, strict=True):
             case = f"N={references} {height}x{width} {name}"
-            error = _difference(value, theirs[name].numpy(), case)
-            print(f"verify {case}: max |onnxruntime - torch| = {error.max():.3g}")
+            expected = theirs[name].numpy()
+            error = _difference(value, expected, case)
             if name != "confidence":
-                worst = max(worst, float(error.max()) / span)
+                scale = _output_scale(name, expected, span)
+                print(
+                    f"verify {case}: max |onnxruntime - torch| = {error.max():.3g} "
+                    f"({error.max() / scale:.2g} of {scale:.3g})"
+                )
+                worst = max(worst, float(error.max()) / scale)
                 continue
+            print(f"verify {case}: max |onnxruntime - torch| = {error.max():.3g}")
             outliers = float((error > CONFIDENCE_TOLERANCE).mean())
             if outliers > CONFIDENCE_OUTLIERS:
                 raise RuntimeError(
@@ -237,10 +244,20 @@ def verify_onnx(model: MVS2D, path: Path, threads: int = 0) -> float:
                 )
     if worst > VERIFY_TOLERANCE:
         raise RuntimeError(
-            f"onnxruntime differs from PyTorch by {worst:.3g} of the depth range "
+            f"onnxruntime differs from PyTorch by {worst:.3g} of an output's scale "
             f"(tolerance {VERIFY_TOLERANCE}): the export is wrong"
         )
     return worst
+
+
+def _output_scale(name: str, expected: np.ndarray, span: float) -> float:
+    """What an output's error is measured against: the depth range (model units) for the maps in
+    depth units (depth, uncertainty); for matching logits and reference keys, whose size depends
+    on the weights, the largest finite |value| PyTorch gives (1 where all are 0)."""
+    if name in map_outputs(has_uncertainty=True):
+        return span
+    finite = np.abs(expected[np.isfinite(expected)])
+    return float(finite.max()) if finite.size and finite.max() > 0 else 1.0
 
 
 def _difference(ours: np.ndarray, theirs: np.ndarray, case: str) -> np.ndarray:
@@ -334,7 +351,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mvs2d-export: {err}", file=sys.stderr)
         args.out.unlink()
         return 1
-    print(f"wrote {args.out}: verified against PyTorch, worst {worst:.2e} of the depth range")
+    print(f"wrote {args.out}: verified against PyTorch, worst {worst:.2e} of an output's scale")
     outputs = [args.out]
     if args.int8:
         from model_export.quantize import quantize_int8

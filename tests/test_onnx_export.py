@@ -218,6 +218,21 @@ def test_export_command_on_our_checkpoint(tmp_path: Path, capsys) -> None:
     )
 
 
+def test_fp16_export_of_a_multi_stage_model_verifies(tmp_path: Path, capsys) -> None:
+    """Matching logits are judged against their own size, not the depth range: with fp16-stored
+    weights the deterministic multi-stage model's layer-4 logits (magnitude ~10) differ by ~0.01,
+    which was 1.4e-3 of a 10 m depth range and failed a correct export."""
+    checkpoint = tmp_path / "robust.safetensors"
+    save_checkpoint(deterministic_model("scannet_robust"), checkpoint, extra={"weights": "formula"})
+    out = tmp_path / "m.onnx"
+    command = ["--checkpoint", str(checkpoint), "--out", str(out), "--validation-scenes", "0"]
+    assert export_main(command + ["--fp16-weights"]) == 0
+    printed = capsys.readouterr().out
+    line = next(x for x in printed.splitlines() if "N=5 64x160 matching_logits_layer4" in x)
+    assert float(line.split("(")[1].split(" of ")[0]) < 1e-3
+    assert "verified against PyTorch" in printed
+
+
 def test_the_bundled_model_is_the_export_of_the_bundled_checkpoint() -> None:
     """The service's default model: fp16-stored weights (half the file), computing in fp32 what
     the committed fp16 checkpoint computes; its metadata says what it was trained on."""
