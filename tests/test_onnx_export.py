@@ -220,8 +220,8 @@ def test_export_command_on_our_checkpoint(tmp_path: Path, capsys) -> None:
 
 def test_fp16_export_of_a_multi_stage_model_verifies(tmp_path: Path, capsys) -> None:
     """Matching logits are judged against their own size, not the depth range: with fp16-stored
-    weights the deterministic multi-stage model's layer-4 logits (magnitude ~10) differ by ~0.01,
-    which was 1.4e-3 of a 10 m depth range and failed a correct export."""
+    weights the deterministic multi-stage model's layer-4 logits (up to ~2.5e4) differ by ~0.01,
+    which was 1.4e-3 of its 9.8 m depth range and failed a correct export."""
     checkpoint = tmp_path / "robust.safetensors"
     save_checkpoint(deterministic_model("scannet_robust"), checkpoint, extra={"weights": "formula"})
     out = tmp_path / "m.onnx"
