@@ -8,7 +8,7 @@ inference of requests of the same shape.
 A multi-view model runs as two sessions, split at the reference keys (``mvs2d_contract.onnx_io``):
 each reference image's keys are computed once and kept in a bounded cache
 (``service.reference_cache``), so an image that serves as a reference again costs only its
-attention.
+attention; one sent encoded (the HTTP layer's JPEG/PNG bytes) is not even decoded again.
 """
 
 import hashlib
@@ -53,6 +53,7 @@ from mvs2d_contract.runtime import (
     create_sessions,
     session_options,
 )
+from service.images import EncodedImage, decode
 from service.preprocess import (
     check_working_resolution,
     checked_image,
@@ -60,7 +61,12 @@ from service.preprocess import (
     resize_output,
     write_view,
 )
-from service.reference_cache import ReferenceKeyCache, ReferenceKeys, image_digest
+from service.reference_cache import (
+    ReferenceKeyCache,
+    ReferenceKeys,
+    encoded_digest,
+    image_digest,
+)
 
 GRAPH_OPTIMIZATION = {
     "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
@@ -105,8 +111,9 @@ class DepthQuery:
 
     source: np.ndarray
     """[h, w, 3] RGB (or [h, w] grey), uint8, uint16 or float in [0, 1]."""
-    references: list[np.ndarray]
-    """The other views, each of any size."""
+    references: list[np.ndarray | EncodedImage]
+    """The other views, each of any size: arrays like ``source``, or JPEG/PNG bytes whose header
+    was checked (``service.images.read_header``), decoded only where their keys are not cached."""
     intrinsics: np.ndarray
     """[3, 3] shared, or [V, 3, 3] one per view (source first), in pixels of each view's own
     image."""
@@ -241,10 +248,14 @@ class DepthEngine:
             raise InputError(
                 "references", f"{len(references)} given; at most {self.options.max_references}"
             )
-        checked = [checked_image(source, "source", None)]
-        checked += [checked_image(r, "references", i) for i, r in enumerate(references)]
-        views = len(checked)
-        source_size = checked[0][0].shape[:2]
+        source_image, source_white = checked_image(source, "source", None)
+        # An encoded reference (from the HTTP layer) is decoded only if its keys are not cached.
+        checked = [
+            r if isinstance(r, EncodedImage) else checked_image(r, "references", i)
+            for i, r in enumerate(references)
+        ]
+        views = len(checked) + 1
+        source_size = source_image.shape[:2]
         k = as_per_view_intrinsics(query.intrinsics, views)
         validate_intrinsics(k)
         p = np.asarray(poses, dtype=np.float64)
@@ -264,22 +275,20 @@ class DepthEngine:
             )
         )
         source_view = np.empty((1, 3, *size), dtype=np.float32)
-        write_view(*checked[0], source_view[0])
+        write_view(source_image, source_white, source_view[0])
         digests, reference_inputs = [], []
         keeps = self.reference_cache.keeps
-        for image, white in checked[1:] if self.multi_view else ():
+        for reference in checked if self.multi_view else ():
             # Without a cache a reference needs no digest, only a name no other one has.
-            name = image_digest(image, white, size) if keeps else next(self._unnamed).to_bytes(8)
+            name = reference_digest(reference, size) if keeps else next(self._unnamed).to_bytes(8)
             digests.append(name)
             held = self.reference_cache.get(name) if keeps else None
             if held is None:
                 held = np.empty((3, *size), dtype=np.float32)
-                write_view(image, white, held)
+                write_view(*_decoded(reference), held)
             reference_inputs.append(held)
-        k_resized = [
-            scale_intrinsics(kv, image.shape[:2], size)
-            for (image, _), kv in zip(checked, k, strict=True)
-        ]
+        image_sizes = [source_size] + [_image_size(r) for r in checked]
+        k_resized = [scale_intrinsics(kv, hw, size) for hw, kv in zip(image_sizes, k, strict=True)]
         images_done = time.perf_counter()
         feed = {"source": source_view}
         if self.multi_view:
@@ -375,3 +384,32 @@ class DepthEngine:
         """Depth of one request: :meth:`prepare`, :meth:`infer`, :meth:`finish`."""
         item = self.prepare(query)
         return self.finish(item, self.infer([item])[0])
+
+
+CheckedReference = EncodedImage | tuple[np.ndarray, float]
+"""A reference as :meth:`DepthEngine.prepare` holds it: still encoded, or a checked image and
+its white level (``service.preprocess.checked_image``)."""
+
+
+def reference_digest(reference: CheckedReference, size: tuple[int, int]) -> bytes:
+    """The cache key of a reference's keys at working ``size``: of its encoded bytes, or of its
+    decoded pixels."""
+    if isinstance(reference, EncodedImage):
+        return encoded_digest(reference.data, size)
+    return image_digest(*reference, size)
+
+
+def _decoded(reference: CheckedReference) -> tuple[np.ndarray, float]:
+    """(image, white) of a reference, decoding an encoded one. ``service.parsing.read_views``
+    leaves encoded only the images whose decoding has nothing to report, so no warning is lost."""
+    if isinstance(reference, EncodedImage):
+        image, _ = decode(reference)
+        return checked_image(image, reference.field, reference.view)
+    return reference
+
+
+def _image_size(reference: CheckedReference) -> tuple[int, int]:
+    """(h, w) of a reference's own image."""
+    if isinstance(reference, EncodedImage):
+        return reference.height, reference.width
+    return reference[0].shape[:2]

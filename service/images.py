@@ -4,6 +4,7 @@ JPEG and PNG only, 8- or 16-bit, grey, RGB or RGBA (alpha is dropped, and said s
 """
 
 import struct
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -57,10 +58,43 @@ def _jpeg_size(data: bytes, field: str, view: int | None) -> tuple[int, int]:
     raise MalformedImage(field, "truncated or corrupt JPEG (no frame header)", view)
 
 
-def decode_image(
-    data: bytes, field: str, view: int | None, max_pixels: int
-) -> tuple[np.ndarray, list[str]]:
-    """Decode to an RGB [h, w, 3] (or grey [h, w]) uint8/uint16 array; returns (image, warnings)."""
+@dataclass(frozen=True)
+class EncodedImage:
+    """A JPEG or PNG whose header passed :func:`read_header`, not decoded yet (``height`` x
+    ``width`` pixels; ``field`` and ``view`` name it in errors)."""
+
+    data: bytes
+    field: str
+    view: int | None
+    kind: str
+    height: int
+    width: int
+
+    @property
+    def may_have_alpha(self) -> bool:
+        """Whether decoding may find an alpha channel (and so warn that it is dropped): a PNG of
+        colour type 4 or 6, or with a ``tRNS`` chunk before its image data. A JPEG never has one."""
+        if self.kind != "png":
+            return False
+        if self.data[25] in (4, 6):
+            return True
+        position = 8
+        while position + 8 <= len(self.data):
+            length = struct.unpack(">I", self.data[position : position + 4])[0]
+            chunk = self.data[position + 4 : position + 8]
+            if chunk == b"tRNS":
+                return True
+            if chunk == b"IDAT":
+                return False
+            position += 12 + length
+        return False
+
+
+def read_header(data: bytes, field: str, view: int | None, max_pixels: int) -> EncodedImage:
+    """Check what the header alone can tell (format, size, truncation) without decompressing.
+
+    Raises MalformedImage, UnsupportedImage or ImageTooLarge naming ``field`` (and ``view``).
+    """
     if not data:
         raise MalformedImage(field, "empty image", view)
     kind, height, width = image_size(data, field, view)
@@ -74,8 +108,14 @@ def decode_image(
         raise MalformedImage(field, "truncated JPEG (no end-of-image marker)", view)
     if kind == "png" and b"IEND" not in data[-12:]:
         raise MalformedImage(field, "truncated PNG (no IEND chunk)", view)
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if image is None or image.shape[:2] != (height, width):
+    return EncodedImage(data, field, view, kind, height, width)
+
+
+def decode(encoded: EncodedImage) -> tuple[np.ndarray, list[str]]:
+    """Decode to an RGB [h, w, 3] (or grey [h, w]) uint8/uint16 array; returns (image, warnings)."""
+    field, view, kind = encoded.field, encoded.view, encoded.kind
+    image = cv2.imdecode(np.frombuffer(encoded.data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None or image.shape[:2] != (encoded.height, encoded.width):
         raise MalformedImage(field, f"corrupt {kind.upper()}: could not be decoded", view)
     warnings = []
     if image.ndim == 3 and image.shape[2] == 4:
@@ -84,3 +124,10 @@ def decode_image(
     elif image.ndim == 3:
         image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
     return image, warnings
+
+
+def decode_image(
+    data: bytes, field: str, view: int | None, max_pixels: int
+) -> tuple[np.ndarray, list[str]]:
+    """:func:`read_header` then :func:`decode`: (image, warnings)."""
+    return decode(read_header(data, field, view, max_pixels))

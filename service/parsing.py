@@ -8,7 +8,7 @@ import numpy as np
 from fastapi import Request
 from starlette.datastructures import UploadFile
 
-from service.images import decode_image
+from service.images import EncodedImage, decode, read_header
 from service.problems import HTTPProblem
 from service.schemas import DepthJSONRequest, DepthOptions
 from service.settings import Settings
@@ -92,18 +92,28 @@ def _base64(text: str, field: str, view: int | None) -> bytes:
         ) from None
 
 
-def decode_views(
+def read_views(
     source: bytes, references: list[bytes], max_pixels: int
-) -> tuple[list[np.ndarray], list[str]]:
-    """Decoded images, source first, and the warnings decoding gave (e.g. alpha dropped)."""
-    images, warnings = [], []
+) -> tuple[list[np.ndarray | EncodedImage], list[str]]:
+    """The views, source first, and the warnings decoding gave (e.g. alpha dropped).
+
+    Every header is checked here. The source is decoded; a reference is left encoded where
+    decoding has nothing to report (no alpha possible), so that the engine decodes it only when
+    its keys are not cached; the others are decoded now, for their warnings.
+    """
+    views: list[np.ndarray | EncodedImage] = []
+    warnings: list[str] = []
     for field, view, data in [("source", None, source)] + [
         ("references", i, r) for i, r in enumerate(references)
     ]:
-        image, notes = decode_image(data, field, view, max_pixels)
-        images.append(image)
+        encoded = read_header(data, field, view, max_pixels)
+        if field == "references" and not encoded.may_have_alpha:
+            views.append(encoded)
+            continue
+        image, notes = decode(encoded)
+        views.append(image)
         warnings += notes
-    return images, warnings
+    return views, warnings
 
 
 def camera_arrays(options: DepthOptions) -> tuple[np.ndarray, np.ndarray]:

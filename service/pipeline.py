@@ -8,7 +8,7 @@ from fastapi import Request
 from starlette.concurrency import run_in_threadpool
 
 from service.engine import DepthMaps, DepthQuery
-from service.parsing import camera_arrays, decode_views
+from service.parsing import camera_arrays, read_views
 from service.problems import busy, timed_out
 from service.queue import ClientDisconnected, QueueFull
 from service.schemas import DepthOptions
@@ -38,9 +38,7 @@ async def estimate(
     while it waited. Raises the service's problems (503 busy or timed out, input errors)."""
     queue = state.require_ready()
     settings, engine = state.settings, state.engine
-    images, warnings = await run_in_threadpool(
-        decode_views, source, references, settings.max_pixels
-    )
+    images, warnings = await run_in_threadpool(read_views, source, references, settings.max_pixels)
     intrinsics, poses = camera_arrays(options)
     query = DepthQuery(
         images[0],

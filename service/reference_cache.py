@@ -28,6 +28,15 @@ def image_digest(image: np.ndarray, white: float, size: tuple[int, int]) -> byte
     return digest.digest()
 
 
+def encoded_digest(data: bytes, size: tuple[int, int]) -> bytes:
+    """What identifies the keys of a reference sent encoded (JPEG or PNG bytes, decoded only on
+    a miss): those bytes and the working ``size``. SHA-256 of a 640x480 JPEG: about 0.05 ms,
+    against 1.6 ms to decode it (PNG: 0.3 against 7.4 ms)."""
+    digest = hashlib.sha256(f"encoded|{size}|".encode())
+    digest.update(data)
+    return digest.digest()
+
+
 class ReferenceKeyCache:
     """Least-recently-used reference keys, at most ``max_bytes`` of arrays (0: keeps nothing).
 

@@ -81,9 +81,9 @@ class DepthJSONResponse(BaseModel):
     model: ModelIdentity
     working_resolution: list[int]
     timings_ms: dict[str, float] = Field(
-        description="milliseconds per stage: decode, preprocess, geometry, queue, reference_keys "
-        "(the keys of references not in the cache, for the whole batch), inference, "
-        "postprocess, encode"
+        description="milliseconds per stage: decode, preprocess (which includes decoding the "
+        "references whose keys were not cached), geometry, queue, reference_keys (the keys of "
+        "references not in the cache, for the whole batch), inference, postprocess, encode"
     )
     warnings: list[str] = Field(
         description="anything the service changed or ignored in the request"

@@ -2,6 +2,7 @@
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import onnx
 import onnxruntime as ort
@@ -11,6 +12,7 @@ from model_export.export import random_inputs
 from mvs2d_contract import ContractError
 from mvs2d_contract.onnx_io import graph_feed, load_model, map_outputs, split_graph
 from mvs2d_contract.runtime import ExecutionPath, create_sessions, session_options
+from service import images
 from service.engine import DepthEngine, DepthQuery, EngineOptions
 from service.reference_cache import ReferenceKeyCache, image_digest
 
@@ -151,3 +153,75 @@ def test_without_a_cache_a_batch_keeps_its_references_apart(exported_models, vie
     alone = engine.estimate(query(views, 2, [3]))
     np.testing.assert_allclose(batched.depth, alone.depth, rtol=0, atol=1e-5)
     assert len(engine.reference_cache) == 0 and engine.reference_cache.computed == 3
+
+
+def test_an_encoded_reference_is_decoded_only_when_its_keys_are_missing(
+    exported_models, views, monkeypatch
+) -> None:
+    """References sent as JPEG bytes (what the HTTP layer hands over) give the depth of the
+    decoded arrays, and a reference whose keys are cached is not decoded again."""
+    decoded = []
+    real_decode = images.cv2.imdecode
+    monkeypatch.setattr(images.cv2, "imdecode", lambda *a: decoded.append(1) or real_decode(*a))
+    engine = engine_with_cache(exported_models, 64)
+    as_arrays = engine_with_cache(exported_models, 0)
+
+    def encoded(source: int, references: list[int]) -> DepthQuery:
+        jpegs = [
+            images.read_header(views["jpegs"][i], "references", n, 10**7)
+            for n, i in enumerate(references)
+        ]
+        return replace(query(views, source, references), references=jpegs)
+
+    engine.estimate(encoded(0, [1, 2]))
+    assert len(decoded) == 2
+    second = engine.estimate(encoded(1, [2, 3]))  # frame 2's keys are cached: only 3 is decoded
+    assert len(decoded) == 3 and engine.reference_cache.hits == 1
+    afresh = as_arrays.estimate(query(views, 1, [2, 3]))
+    np.testing.assert_allclose(second.depth, afresh.depth, rtol=0, atol=1e-5)
+    assert second.working_resolution == afresh.working_resolution
+
+
+def test_an_encoded_reference_that_does_not_decode_names_itself(exported_models, views) -> None:
+    """Its header passed when the request was read; the error comes when the engine decodes it
+    (a miss), naming the field and the view, and the engine goes on serving."""
+    engine = engine_with_cache(exported_models, 64)
+    jpeg = views["jpegs"][1]
+    headers_only = jpeg[: jpeg.index(b"\xff\xda")] + b"\xff\xd9"  # no scan data
+    reference = images.read_header(headers_only, "references", 0, 10**7)
+    with pytest.raises(images.MalformedImage, match="could not be decoded") as raised:
+        engine.estimate(replace(query(views, 0, [1]), references=[reference]))
+    assert (raised.value.field, raised.value.view) == ("references", 0)
+    assert np.isfinite(engine.estimate(query(views, 0, [1])).depth).all()
+
+
+def test_the_header_says_whether_decoding_may_find_alpha() -> None:
+    """``may_have_alpha`` decides whether a reference may stay encoded (decoded later with its
+    warnings unread): true wherever OpenCV's decoder finds alpha, for every PNG colour type with
+    and without transparency; false for plain RGB, grey, palette and JPEG. (Grey with a tRNS
+    chunk decodes without alpha: such an image is decoded at once, which costs only time.)"""
+    import io
+
+    from PIL import Image
+
+    def png(image: Image.Image, **options: object) -> bytes:
+        out = io.BytesIO()
+        image.save(out, format="PNG", **options)
+        return out.getvalue()
+
+    cases = {
+        "RGB": (png(Image.new("RGB", (8, 4), (1, 2, 3))), False),
+        "grey": (png(Image.new("L", (8, 4), 7)), False),
+        "palette": (png(Image.new("P", (8, 4), 1)), False),
+        "JPEG": (cv2.imencode(".jpg", np.zeros((4, 8, 3), np.uint8))[1].tobytes(), False),
+        "RGBA": (png(Image.new("RGBA", (8, 4), (1, 2, 3, 4))), True),
+        "grey+alpha": (png(Image.new("LA", (8, 4), (1, 2))), True),
+        "palette+tRNS": (png(Image.new("P", (8, 4), 1), transparency=1), True),
+        "RGB+tRNS": (png(Image.new("RGB", (8, 4), (1, 2, 3)), transparency=(1, 2, 3)), True),
+        "grey+tRNS": (png(Image.new("L", (8, 4), 7), transparency=7), True),
+    }
+    for name, (data, expected) in cases.items():
+        header = images.read_header(data, "references", 0, 100)
+        _, warnings = images.decode(header)
+        assert header.may_have_alpha == expected, name
+        assert header.may_have_alpha or not warnings, name

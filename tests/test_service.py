@@ -148,6 +148,20 @@ def test_model_health_and_metrics(server) -> None:
     assert "/openapi.json" in httpx.get(f"{url}/docs").text
 
 
+def test_a_reference_with_alpha_says_so_every_time(server) -> None:
+    """A cached reference is not decoded again, but one that may carry alpha always is: every
+    answer that drops its alpha says so, not only the first."""
+    url, _ = server
+    views = example_views()
+    bgra = cv2.cvtColor(views["images"][1], cv2.COLOR_RGB2BGRA)
+    images = [views["jpegs"][0], cv2.imencode(".png", bgra)[1].tobytes(), views["jpegs"][2]]
+    meta = metadata(format="json", working_resolution=[96, 128])
+    for _ in range(2):
+        answer = httpx.post(f"{url}/depth", **multipart(images, meta), timeout=60)
+        assert answer.status_code == 200
+        assert answer.json()["warnings"] == ["references[0]: alpha channel ignored"]
+
+
 def png_header_only(width: int, height: int) -> bytes:
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
     chunk = (
@@ -199,6 +213,14 @@ def bad_requests() -> list[tuple[str, dict, int, str]]:
             multipart([good[0][: len(good[0]) // 2], *good[1:]], meta),
             400,
             "truncated JPEG",
+        ),
+        (
+            "undecodable reference",  # its header is sound: decoded (and refused) by the engine
+            multipart(
+                [good[0], good[1][: good[1].index(b"\xff\xda")] + b"\xff\xd9", good[2]], meta
+            ),
+            400,
+            "references[0]: corrupt JPEG: could not be decoded",
         ),
         (
             "truncated reference",
