@@ -3,8 +3,10 @@ an image that serves as a reference again (the neighbouring frames of a scan) is
 the feature extractor again.
 
 Keys depend on the image alone (``mvs2d_contract.onnx_io``, format 3), so an entry is found by a
-digest of the decoded image and the working resolution it was resized to (each engine has its
-own cache, so an entry never meets another model's keys). Reusing an entry gives the same keys
+digest of the image and the working resolution it was resized to: of the decoded pixels
+(:func:`image_digest`) or, for a reference the server still holds encoded, of its JPEG/PNG bytes
+(:func:`encoded_digest`). Each engine has its own cache, so an entry never meets another model's
+keys. Reusing an entry gives the same keys
 the engine would compute again, to the rounding of the batch they were first computed in.
 """
 
@@ -31,7 +33,7 @@ def image_digest(image: np.ndarray, white: float, size: tuple[int, int]) -> byte
 def encoded_digest(data: bytes, size: tuple[int, int]) -> bytes:
     """What identifies the keys of a reference sent encoded (JPEG or PNG bytes, decoded only on
     a miss): those bytes and the working ``size``. SHA-256 of a 640x480 JPEG: about 0.05 ms,
-    against 1.6 ms to decode it (PNG: 0.3 against 7.4 ms)."""
+    against 1.75 ms to decode it (PNG: 0.26 against 6.8 ms; Intel Xeon with AMX, one core)."""
     digest = hashlib.sha256(f"encoded|{size}|".encode())
     digest.update(data)
     return digest.digest()
