@@ -10,12 +10,78 @@ output, summed over views, is added to the encoder feature (paper Sec. 3.2).
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from model_export.epipolar import sample_references
+from mvs2d_contract.onnx_io import MAX_SIDE
 
 INSIDE, OUTSIDE = 0, 1
 """Rows of the mask code table."""
+
+HYPOTHESES_PER_CHUNK = 4
+"""Hypotheses sampled and dotted with the query at a time in the ``sampled`` layout. The keys
+sampled at every hypothesis at once ([B, N, c, D, h, w] float32: 20 MB per reference at 480x640
+for layer2) go out to memory and back; a chunk's stay in the CPU's caches. The sum runs over
+channels, not hypotheses, so the numbers are the same (``benchmarks/attention_layout.py``)."""
+
+
+def layout_for(channels: int, num_hypotheses: int, stride: int) -> str:
+    """The cheaper logits layout of a stage that is safe at every working resolution.
+
+    ``sampled`` samples each reference's c-channel keys at the D hypotheses of each source pixel
+    and dots them with its query: c x D values per source pixel and reference. ``similarity``
+    first dots every query with every key of a reference map of h' x w' pixels (one matrix
+    product, which runs on the CPU's matrix units) and then samples that one-channel map: h' x w'
+    values per source pixel. The two are equal because bilinear sampling is linear in the map
+    (zero padding included). ``similarity`` is chosen where it needs no more memory than
+    ``sampled`` even for the largest map (``MAX_SIDE`` / stride on each side): for ResNet-18's
+    stride-32 stage (c = 128, D = 32) and no other of the released layouts.
+    """
+    largest_map = (MAX_SIDE // stride) ** 2
+    return "similarity" if largest_map <= channels * num_hypotheses else "sampled"
+
+
+def sampled_logits(
+    query: torch.Tensor, keys: torch.Tensor, grid: torch.Tensor, hypotheses_per_chunk: int
+) -> torch.Tensor:
+    """Unscaled dot products of each source pixel's query with the keys sampled at its
+    hypotheses, ``hypotheses_per_chunk`` hypotheses at a time.
+
+    Args:
+        query: [B, c, h, w]; keys: [B, N, c, h', w']; grid: [B, N, D, h, w, 2].
+    Returns:
+        [B, N, D, h, w].
+    """
+    query = query.unsqueeze(1).unsqueeze(3)  # [B, 1, c, 1, h, w]
+    chunks = [
+        (query * sample_references(keys, part)).sum(2)  # [B, N, chunk, h, w]
+        for part in grid.split(hypotheses_per_chunk, dim=2)
+    ]
+    return torch.cat(chunks, dim=2)
+
+
+def similarity_logits(query: torch.Tensor, keys: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """The same as :func:`sampled_logits`, through the similarity of every query to every key.
+
+    Args:
+        query: [B, c, h, w]; keys: [B, N, c, h', w']; grid: [B, N, D, h, w, 2].
+    Returns:
+        [B, N, D, h, w].
+    """
+    batch, views, _, ref_height, ref_width = keys.shape
+    num_depths, height, width = grid.shape[2], grid.shape[3], grid.shape[4]
+    similarity = query.flatten(2).transpose(1, 2).unsqueeze(1) @ keys.flatten(3)  # [B, N, hw, h'w']
+    pixels = batch * views * height * width
+    per_pixel_grid = grid.permute(0, 1, 3, 4, 2, 5).reshape(pixels, num_depths, 1, 2)
+    sampled = F.grid_sample(
+        similarity.reshape(pixels, 1, ref_height, ref_width),
+        per_pixel_grid,
+        mode="bilinear",
+        padding_mode="zeros",
+        align_corners=True,
+    )  # [B*N*h*w, 1, D, 1]
+    return sampled.reshape(batch, views, height, width, num_depths).permute(0, 1, 4, 2, 3)
 
 
 class DepthCode(nn.Module):
@@ -64,6 +130,7 @@ class EpipolarAttention(nn.Module):
         depth_code: str,
         reduction: int,
         trained_views: int,
+        stride: int,
     ) -> None:
         super().__init__()
         att_channels = channels // reduction
@@ -77,6 +144,10 @@ class EpipolarAttention(nn.Module):
         self.scale = 1.0 / math.sqrt(att_channels)
         self.trained_views = trained_views
         """Views per training sample, source included: the view sum is scaled to its references."""
+        self.layout = layout_for(att_channels, num_hypotheses, stride)
+        """How the logits are computed (not a weight; :func:`layout_for`)."""
+        self.hypotheses_per_chunk = HYPOTHESES_PER_CHUNK
+        """Hypotheses at a time in the ``sampled`` layout."""
 
     def reference_keys(self, reference_features: torch.Tensor) -> torch.Tensor:
         """The key maps [M, c, h, w] of M reference feature-extractor maps [M, C, h, w].
@@ -108,8 +179,11 @@ class EpipolarAttention(nn.Module):
             (scaled dot products before the softmax over hypotheses).
         """
         query = self.query(source_feature)  # [B, c, h, w]
-        sampled = sample_references(keys, grid)  # [B, N, c, D, h, w]
-        logits = (query.unsqueeze(1).unsqueeze(3) * sampled).sum(2) * self.scale  # [B, N, D, h, w]
+        if self.layout == "similarity":
+            logits = similarity_logits(query, keys, grid)
+        else:
+            logits = sampled_logits(query, keys, grid, self.hypotheses_per_chunk)
+        logits = logits * self.scale
         weights = logits.softmax(dim=2)
 
         # value(k) = depth_code[k] * mask_code[outside(k)]: split the weights by mask row

@@ -49,6 +49,7 @@ class MVS2D(nn.Module):
                     config.depth_code,
                     config.attention_reduction,
                     trained_views=config.trained_views,
+                    stride=STAGE_STRIDES[name],
                 )
                 for name in layers
             }

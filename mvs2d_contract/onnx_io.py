@@ -46,6 +46,9 @@ FORMAT_VERSION = "3"
 OPTIONAL_PROPS = ("working_resolution",)
 """Metadata keys a format-2 file may lack (added after the format; their absence means empty)."""
 SIZE_MULTIPLE = 32
+MAX_SIDE = 2048
+"""The largest working-resolution side (pixels) a model is run at; the exporter sizes the
+attention's layout for it (``model_export.attention.similarity_fits``)."""
 IMAGE_INPUTS: dict[str, int] = {"source": 4, "references": 5}
 """Image input name -> rank."""
 REQUIRED_OUTPUTS: tuple[str, ...] = ("depth", "confidence")

@@ -9,11 +9,10 @@ import cv2
 import numpy as np
 
 from mvs2d_contract import InputError
-from mvs2d_contract.onnx_io import SIZE_MULTIPLE
+from mvs2d_contract.onnx_io import MAX_SIDE, SIZE_MULTIPLE
 
 MIN_SIDE = 64
 """Smallest working side: the 1/32 feature map must be at least 2 pixels wide."""
-MAX_SIDE = 2048
 
 
 PIXEL_RANGES = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}

@@ -1,0 +1,78 @@
+"""The matching logits' two layouts and the chunking give the numbers of the plain definition:
+dot each source pixel's query with the reference keys bilinearly sampled at its hypotheses."""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from model_export.attention import layout_for, sampled_logits, similarity_logits
+from model_export.config import VARIANTS
+from model_export.mvs2d import MVS2D
+
+BATCH, VIEWS, CHANNELS, DEPTHS, HEIGHT, WIDTH = 2, 3, 8, 7, 5, 6
+
+
+def inputs(seed: int = 0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """query [B, c, h, w], keys [B, N, c, h, w] and a grid [B, N, D, h, w, 2] whose points lie
+    inside, across the edges (bilinear taps half outside) and far outside (2, as the contract
+    writes them)."""
+    generator = torch.Generator().manual_seed(seed)
+    query = torch.randn(BATCH, CHANNELS, HEIGHT, WIDTH, generator=generator)
+    keys = torch.randn(BATCH, VIEWS, CHANNELS, HEIGHT, WIDTH, generator=generator)
+    grid = torch.rand(BATCH, VIEWS, DEPTHS, HEIGHT, WIDTH, 2, generator=generator) * 2.4 - 1.2
+    grid[:, :, 0] = 2.0
+    return query, keys, grid
+
+
+def plain_logits(query: torch.Tensor, keys: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+    """[B, N, D, h, w]: one hypothesis and one view at a time, straight from the definition."""
+    out = torch.empty(grid.shape[:5])
+    for view in range(grid.shape[1]):
+        for depth in range(grid.shape[2]):
+            sampled = F.grid_sample(
+                keys[:, view],
+                grid[:, view, depth],
+                mode="bilinear",
+                padding_mode="zeros",
+                align_corners=True,
+            )  # [B, c, h, w]
+            out[:, view, depth] = (query * sampled).sum(1)
+    return out
+
+
+@pytest.mark.parametrize("per_chunk", [1, 3, 4, DEPTHS])
+def test_sampled_logits_in_chunks_equal_the_definition(per_chunk: int) -> None:
+    query, keys, grid = inputs()
+    expected = plain_logits(query, keys, grid)
+    got = sampled_logits(query, keys, grid, per_chunk)
+    assert got.shape == expected.shape
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+
+
+def test_similarity_logits_equal_the_definition_and_have_its_gradients() -> None:
+    query, keys, grid = inputs(seed=1)
+    query.requires_grad_(True)
+    keys.requires_grad_(True)
+    weights = torch.randn(grid.shape[:5])
+    expected = plain_logits(query, keys, grid)
+    expected_grads = torch.autograd.grad((expected * weights).sum(), (query, keys))
+    got = similarity_logits(query, keys, grid)
+    grads = torch.autograd.grad((got * weights).sum(), (query, keys))
+    torch.testing.assert_close(got, expected, rtol=1e-5, atol=1e-5)
+    for ours, theirs in zip(grads, expected_grads, strict=True):
+        torch.testing.assert_close(ours, theirs, rtol=1e-5, atol=1e-5)
+
+
+def test_similarity_is_chosen_only_where_its_largest_map_fits_the_sampled_memory() -> None:
+    # 2048 / 32 = 64: a 64 x 64 reference map against c x D = 4096 samples per source pixel.
+    assert layout_for(128, 32, 32) == "similarity"
+    assert layout_for(127, 32, 32) == "sampled"
+    assert layout_for(64, 32, 16) == "sampled"  # 128 x 128 = 16384 > 2048
+    layouts = {
+        name: {stage: module.layout for stage, module in MVS2D(VARIANTS[name]).attention.items()}
+        for name in ("scannet", "scannet_robust")
+    }
+    assert layouts == {
+        "scannet": {"layer2": "sampled"},
+        "scannet_robust": {"layer2": "sampled", "layer3": "sampled", "layer4": "similarity"},
+    }
