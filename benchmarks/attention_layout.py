@@ -40,8 +40,6 @@ from service.engine import DepthEngine, EngineOptions  # noqa: E402
 BUNDLED_CHECKPOINT = ROOT / "checkpoints" / "mvs2d_scannet_synthetic.fp16.safetensors"
 REFERENCES = (2, 6)
 CACHE_MB = 256.0
-
-
 LAYOUTS = ("all at once", "chunks", "default")
 
 
