@@ -6,7 +6,7 @@
 Paths: cpu/fp32, openvino/fp32, openvino/bf16 (where the CPU has native bf16), and with
 ``--int8`` cpu/int8 and openvino/int8; plus PyTorch eager fp32 on the bundled checkpoint. Speed
 is ``DepthEngine.estimate`` on a 640x480 request (resizing, float64 grids, inference, resizing
-back) at working resolutions 192x256 and 480x640 with 2 and 6 references; ratios are against
+back) at working resolutions 192x256, the model's default and 480x640 with 2 and 6 references; ratios are against
 cpu/fp32 in this run. Accuracy: AbsRel of each path on the synthetic test split and, where
 present, on real ScanNet frames (``$MVS2D_SHARED``). Cold start: ``mvs2d-serve`` (auto) to
 /readyz, with an empty and with a warm OpenVINO cache. Prints the CPU and its bf16 flags first.
@@ -40,7 +40,7 @@ from model_export.working_resolution import latency_request  # noqa: E402
 from mvs2d_contract.onnx_io import read_metadata  # noqa: E402
 from mvs2d_contract.runtime import (  # noqa: E402
     ExecutionPath,
-    openvino_device,
+    openvino_backend,
     unavailable_reason,
 )
 from service.engine import DepthEngine, DepthQuery, EngineOptions  # noqa: E402
@@ -50,6 +50,7 @@ from fixtures import SHARED  # noqa: E402
 
 CHECKPOINT = ROOT / "checkpoints" / "mvs2d_scannet_synthetic.fp16.safetensors"
 SIZES = ((192, 256), HIGH_RESOLUTION)
+"""Working resolutions timed, besides the model's recorded default."""
 REFERENCES = (2, 6)
 FLOAT_PATHS = ("cpu/fp32", "openvino/fp32", "openvino/bf16")
 INT8_PATHS = ("cpu/int8", "openvino/int8")
@@ -58,11 +59,13 @@ INT8_PATHS = ("cpu/int8", "openvino/int8")
 def cpu_line() -> str:
     text = Path("/proc/cpuinfo").read_text()
     flags = [f for f in ("amx_bf16", "avx512_bf16") if f" {f}" in text] or ["neither"]
-    device = openvino_device()
-    capabilities = device.ep_metadata.get("OPTIMIZATION_CAPABILITIES", "-") if device else "-"
-    return (
-        f"CPU: {cpu_model()}; bf16 flags: {', '.join(flags)}; OpenVINO capabilities: {capabilities}"
+    backend, reason = openvino_backend()
+    openvino = (
+        f"OpenVINO through {backend.name}, capabilities: {' '.join(backend.capabilities)}"
+        if backend
+        else f"no OpenVINO ({reason})"
     )
+    return f"CPU: {cpu_model()}; bf16 flags: {', '.join(flags)}; {openvino}"
 
 
 def median_estimate(engine: DepthEngine, query: DepthQuery, repeats: int) -> tuple[float, float]:
@@ -102,12 +105,14 @@ def speed(models: dict[str, Path], repeats: int) -> None:
     print("| path | working size | refs | seconds | FPS | vs cpu/fp32 | grids ms | 6/2-ref FPS |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     baseline, two_refs = {}, {}
+    default = read_metadata(models["cpu/fp32"]).default_resolution
+    sizes = sorted({*SIZES, tuple(default)})
     for name, model in models.items():
         provider, precision = name.split("/")
         # No reference reused: each repeat computes its references, as a fresh request does.
         options = EngineOptions(provider=provider, precision=precision, reference_cache_mb=0)
         engine = DepthEngine(model, options)
-        for size in SIZES:
+        for size in sizes:
             for refs in REFERENCES:
                 query = replace(latency_request(refs), working_resolution=size)
                 seconds, grids = median_estimate(engine, query, repeats)
@@ -121,7 +126,7 @@ def speed(models: dict[str, Path], repeats: int) -> None:
                 )
         del engine  # an idle OpenVINO session's threads would slow the next path down
         gc.collect()
-    for size in SIZES:
+    for size in sizes:
         seconds = torch_seconds(size, 2, repeats)
         if seconds is not None:
             print(

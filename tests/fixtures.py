@@ -188,10 +188,18 @@ def example_views(frame_ids: tuple[int, ...] = (0, 1, 2)) -> dict[str, np.ndarra
 
 
 def session_feed(session, inputs: tuple) -> dict[str, np.ndarray]:
-    """The ONNX feed of network inputs (source, references, intrinsics, ref_from_source; arrays
-    or tensors) for an onnxruntime ``session`` of an mvs2d model: the grids from its metadata."""
-    from mvs2d_contract.onnx_io import ModelMetadata, graph_feed
+    """:func:`network_feed` for an onnxruntime ``session`` of an mvs2d model (its metadata)."""
+    from mvs2d_contract.onnx_io import ModelMetadata
 
-    metadata = ModelMetadata.from_props(dict(session.get_modelmeta().custom_metadata_map))
+    return network_feed(
+        ModelMetadata.from_props(dict(session.get_modelmeta().custom_metadata_map)), inputs
+    )
+
+
+def network_feed(metadata, inputs: tuple) -> dict[str, np.ndarray]:
+    """The ONNX feed of network inputs (source, references, intrinsics, ref_from_source; arrays
+    or tensors) for a model with ``metadata``: the grids built from it."""
+    from mvs2d_contract.onnx_io import graph_feed
+
     arrays = (x.numpy() if hasattr(x, "numpy") else x for x in inputs)
     return graph_feed(metadata, *arrays)

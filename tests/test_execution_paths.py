@@ -8,19 +8,22 @@ import pytest
 from test_golden import TOLERANCE_X_NOISE
 
 from model_export.validation import write_metadata
-from mvs2d_contract.onnx_io import ModelMetadata
+from mvs2d_contract import openvino_runtime
+from mvs2d_contract.onnx_io import ModelMetadata, read_metadata
 from mvs2d_contract.runtime import (
     MAX_ABSREL_CHANGE,
+    OPENVINO_HINTS,
     ExecutionPath,
     PathUnavailable,
     choose_path,
     create_session,
+    openvino_has_bf16,
     session_options,
     unavailable_reason,
 )
 from service.engine import DepthEngine, EngineOptions
 
-from fixtures import GOLDEN_FILES, golden, golden_inputs, needs_shared, sensitivity, session_feed
+from fixtures import GOLDEN_FILES, golden, golden_inputs, needs_shared, network_feed, sensitivity
 
 FLOAT_PATHS = [
     ExecutionPath("cpu", "fp32"),
@@ -37,8 +40,6 @@ AbsRel below, and the validation ``mvs2d-export`` records)."""
 
 
 def _float_metadata(exported_models) -> ModelMetadata:
-    from mvs2d_contract.onnx_io import read_metadata
-
     return read_metadata(exported_models("scannet"))
 
 
@@ -48,23 +49,42 @@ def _skip_unless_available(path: ExecutionPath, metadata: ModelMetadata) -> None
         pytest.skip(f"{path} cannot run here: {reason}")
 
 
-@needs_shared
-@pytest.mark.parametrize("path", FLOAT_PATHS, ids=str)
-@pytest.mark.parametrize("name", sorted(GOLDEN_FILES))
-def test_every_path_reproduces_the_goldens(name: str, path: ExecutionPath, official_models) -> None:
-    variant = GOLDEN_FILES[name]
-    model = official_models(variant)
-    session = create_session(str(model), path, session_options(path, 0))
-    _skip_unless_available(
-        path, ModelMetadata.from_props(dict(session.get_modelmeta().custom_metadata_map))
-    )
+def _assert_reproduces_golden(session, name: str, metadata: ModelMetadata, precision: str) -> None:
+    """``session``'s depth on golden ``name``'s inputs: fp32 within today's tolerance, bf16
+    within :data:`BF16_MEDIAN_X_SPREAD`."""
     g, noise = golden(name), sensitivity()[name]
-    depth = session.run(["depth"], session_feed(session, golden_inputs(g)))[0][0, 0]
-    if path.precision == "fp32":
+    depth = session.run(["depth"], network_feed(metadata, golden_inputs(g)))[0][0, 0]
+    if precision == "fp32":
         assert np.abs(depth - g["depth"]).max() <= TOLERANCE_X_NOISE * noise["noise64_full"]
     else:
         median = np.median(np.abs(depth - g["depth"]))
         assert median <= BF16_MEDIAN_X_SPREAD * noise["full_std"], median
+
+
+@needs_shared
+@pytest.mark.parametrize("path", FLOAT_PATHS, ids=str)
+@pytest.mark.parametrize("name", sorted(GOLDEN_FILES))
+def test_every_path_reproduces_the_goldens(name: str, path: ExecutionPath, official_models) -> None:
+    model = official_models(GOLDEN_FILES[name])
+    metadata = read_metadata(model)
+    _skip_unless_available(path, metadata)
+    session = create_session(str(model), path, session_options(path, 0))
+    _assert_reproduces_golden(session, name, metadata, path.precision)
+
+
+@needs_shared
+@pytest.mark.parametrize("name", sorted(GOLDEN_FILES))
+def test_openvinos_own_runtime_reproduces_the_goldens(name: str, official_models) -> None:
+    """The ``openvino`` provider's second backend, on every machine that has it (it serves only
+    where the onnxruntime plugin offers no device, e.g. on AMD CPUs)."""
+    if openvino_runtime.cpu_core()[0] is None:
+        pytest.skip(openvino_runtime.cpu_core()[1])
+    model = official_models(GOLDEN_FILES[name])
+    precisions = ["fp32", "bf16"] if openvino_has_bf16() else ["fp32"]
+    for precision in precisions:
+        config = {"INFERENCE_PRECISION_HINT": OPENVINO_HINTS[precision]}
+        session = openvino_runtime.OpenVINOSession(str(model), config)
+        _assert_reproduces_golden(session, name, read_metadata(model), precision)
 
 
 def test_bf16_keeps_the_bundled_models_accuracy() -> None:
@@ -120,16 +140,17 @@ def test_auto_takes_reduced_precision_only_where_validated(exported_models, tmp_
 
 
 def test_explicit_paths_that_cannot_be_had_stop_the_server(exported_models) -> None:
-    """Exit 2 with the reason, never a silent fallback; the missing plugin is hidden from a real
-    ``mvs2d-serve`` process by making its import fail."""
+    """Exit 2 with the reason, never a silent fallback; a missing OpenVINO (the onnxruntime
+    plugin and OpenVINO's own runtime) is hidden from a real ``mvs2d-serve`` process by making
+    their imports fail."""
     import subprocess
     import sys
 
-    hide_openvino = "import sys; sys.modules['onnxruntime_ep_openvino'] = None; "
+    hide_openvino = "import sys; sys.modules['onnxruntime_ep_openvino'] = None; sys.modules['openvino'] = None; "
     serve = "from service.cli import main; sys.exit(main(sys.argv[1:]))"
     model = str(exported_models("scannet"))
     cases = [
-        (hide_openvino, ["--provider", "openvino"], "OpenVINO execution provider is not installed"),
+        (hide_openvino, ["--provider", "openvino"], "OpenVINO's runtime is not installed"),
         ("import sys; ", ["--provider", "cpu", "--precision", "bf16"], "bf16 runs on the openvino"),
         ("import sys; ", ["--precision", "int8"], "the model file is a float model"),
     ]

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from live_server import running_server
 
-from mvs2d_contract.runtime import openvino_device
+from mvs2d_contract.runtime import openvino_backend
 from service.engine import DepthEngine, EngineOptions
 
 from fixtures import example_query, example_views
@@ -119,7 +119,7 @@ def test_model_health_and_metrics(server) -> None:
     assert info["default_working_resolution"] == info["training_resolution"]
     assert info["working_resolution_choice"] == {}
     # auto on a model with no recorded validation: fp32, on OpenVINO where it is installed.
-    provider = "cpu" if openvino_device() is None else "openvino"
+    provider = "cpu" if openvino_backend()[0] is None else "openvino"
     execution = info["execution"]
     assert (execution["path"], execution["validated"], info["validation"]) == (
         f"{provider}/fp32",
