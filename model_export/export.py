@@ -281,7 +281,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--int8",
         type=Path,
-        help="also write an int8 (QDQ) twin here (experimental: check its accuracy first)",
+        help="also write an int8 (QDQ) twin here: NNCF, accuracy-controlled on rendered scenes "
+        "(minutes); its accuracy is recorded with the validation",
     )
     parser.add_argument(
         "--validation-scenes",

@@ -1,4 +1,5 @@
-"""The int8 twin keeps the contract and quantises the convolutions."""
+"""The int8 twin keeps the contract and quantises the convolutions (NNCF without accuracy
+control here: the control's minutes of re-scoring are NNCF's own algorithm)."""
 
 from pathlib import Path
 
@@ -15,7 +16,7 @@ from fixtures import example_query
 
 def test_int8_twin(tmp_path: Path, exported_models) -> None:
     out = tmp_path / "int8.onnx"
-    quantize_int8(exported_models("scannet"), out, (64, 96), count=2)
+    quantize_int8(exported_models("scannet"), out, (64, 96), count=2, max_change=None)
     graph = onnx.load(str(out))
     ops = {n.op_type for n in graph.graph.node}
     assert {"QuantizeLinear", "DequantizeLinear", "Conv"} <= ops
