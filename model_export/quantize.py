@@ -120,9 +120,10 @@ def quantize_int8(
     most ``max_change`` (relative) above the float model's on them; None: quantise everything
     quantisable, without control (seconds instead of minutes).
     """
-    source = {p.key: p.value for p in onnx.load(str(fp32_model)).metadata_props}
+    model = onnx.load(str(fp32_model))
+    source = {p.key: p.value for p in model.metadata_props}
     metadata = ModelMetadata.from_props(source)
-    model = weights_as_initializers(onnx.load(str(fp32_model)))
+    model = weights_as_initializers(model)
     items = rendered_items(metadata, size, count)
     settings = {
         "preset": nncf.QuantizationPreset.MIXED,
