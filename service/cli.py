@@ -79,6 +79,10 @@ def main(argv: list[str] | None = None) -> int:
         "execution path chosen",
         extra={"fields": {"execution": engine.path_name, "reason": engine.choice.reason}},
     )
+    if engine.default_resolution_caveat:
+        log.warning(
+            engine.default_resolution_caveat, extra={"fields": {"execution": engine.path_name}}
+        )
     if settings.cache_dir and engine.choice.path.provider != "openvino":
         log.warning(
             "cache_dir is not used: only the openvino provider compiles",

@@ -209,6 +209,23 @@ class DepthEngine:
         return str(self.choice.path)
 
     @property
+    def default_resolution_caveat(self) -> str | None:
+        """Why the model's recorded default working resolution may miss its latency rule here:
+        it was measured on another execution path (None where it was measured on this one, or
+        not measured)."""
+        choice = self.metadata.working_resolution
+        if not choice or choice["path"] == self.path_name:
+            return None
+        height, width = choice["chosen"]
+        seconds = choice["candidates"][f"{height}x{width}"]["seconds"]
+        return (
+            f"the default working resolution {height}x{width} was chosen on {choice['path']} "
+            f"({seconds:.3f} s for a 640x480, 2-reference request, {choice['cpu']}); this server "
+            f"runs {self.path_name}, which may be slower: requests that need speed can ask for "
+            "a smaller working_resolution"
+        )
+
+    @property
     def multi_view(self) -> bool:
         return bool(self.metadata.attention_layers)
 

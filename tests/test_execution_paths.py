@@ -178,3 +178,32 @@ def test_the_compile_cache_is_written_and_reused(exported_models, tmp_path) -> N
     assert cached, "OpenVINO wrote no compiled model"
     DepthEngine(model, options)
     assert sorted(p.name for p in tmp_path.iterdir()) == cached
+
+
+def test_a_default_resolution_measured_on_another_path_is_flagged(
+    exported_models, tmp_path
+) -> None:
+    """The recorded default keeps its latency only on the path it was measured on; served on
+    another one, the engine says so (``mvs2d-serve`` logs it as a warning)."""
+    out = tmp_path / "chosen.onnx"
+    out.write_bytes(exported_models("scannet").read_bytes())
+    choice = {
+        "chosen": [64, 96],
+        "candidates": {"64x96": {"absrel": 0.1, "data": {}, "seconds": 0.0123}},
+        "cpu": "test CPU",
+        "date": "-",
+        "path": "openvino/bf16",
+        "rule": "test",
+    }
+    write_metadata(out, working_resolution=choice)
+    cpu = DepthEngine(out, EngineOptions(warmup=False, provider="cpu", precision="fp32"))
+    assert cpu.default_resolution_caveat == (
+        "the default working resolution 64x96 was chosen on openvino/bf16 (0.012 s for a "
+        "640x480, 2-reference request, test CPU); this server runs cpu/fp32, which may be "
+        "slower: requests that need speed can ask for a smaller working_resolution"
+    )
+    write_metadata(out, working_resolution={**choice, "path": "cpu/fp32"})
+    same = DepthEngine(out, EngineOptions(warmup=False, provider="cpu", precision="fp32"))
+    assert same.default_resolution_caveat is None
+    unmeasured = DepthEngine(exported_models("scannet"), EngineOptions(warmup=False))
+    assert unmeasured.default_resolution_caveat is None
