@@ -6,10 +6,11 @@
 Paths: cpu/fp32, openvino/fp32, openvino/bf16 (where the CPU has native bf16), and with
 ``--int8`` cpu/int8 and openvino/int8; plus PyTorch eager fp32 on the bundled checkpoint. Speed
 is ``DepthEngine.estimate`` on a 640x480 request (resizing, float64 grids, inference, resizing
-back) at working resolutions 192x256, the model's default and 480x640 with 2 and 6 references; ratios are against
-cpu/fp32 in this run. Accuracy: AbsRel of each path on the synthetic test split and, where
-present, on real ScanNet frames (``$MVS2D_SHARED``). Cold start: ``mvs2d-serve`` (auto) to
-/readyz, with an empty and with a warm OpenVINO cache. Prints the CPU and its bf16 flags first.
+back) at working resolutions 192x256, the model's default and 480x640 with 2 and 6 references;
+ratios are against cpu/fp32 in this run. Accuracy: AbsRel of each path on the synthetic test
+split and, where present, on real ScanNet frames (``$MVS2D_SHARED``). Cold start:
+``mvs2d-serve`` (auto) to /readyz, with an empty and with a warm OpenVINO cache. Prints the CPU,
+its bf16 flags and what runs OpenVINO first.
 Not part of CI (minutes; this machine is noisy: compare numbers within one run only).
 """
 

@@ -42,7 +42,8 @@ from mvs2d_contract.runtime import (
 CALIBRATION_SEED_OFFSET = 800_000_000
 """Calibration and control scenes: seeds apart from training, validation and the test split."""
 ATTENTION_OPS = ["MatMul", "Mul", "ReduceSum", "ReduceMean", "Div", "Sub", "GridSample", "Softmax"]
-"""Operation types never quantised: the attention's logits and what normalises them."""
+"""Operation types never quantised, wherever they occur: the attention's dot products, its
+sampling and the normalisation of its logits are made of them."""
 
 Item = tuple[dict[str, np.ndarray], np.ndarray]
 """One control scene: the graph's feed, and the source's ground-truth depth [h, w] (0 = none)."""
