@@ -5,6 +5,9 @@ d_1..d_D of every reference view i. The key of hypothesis k is the reference key
 p at depth d_k projects; its value is the hypothesis' depth code times a mask code (one learned
 vector for "inside the reference image and in front of it", one for "outside"). The attention
 output, summed over views, is added to the encoder feature (paper Sec. 3.2).
+
+A stage with a band (``MVS2DConfig.band_layers``) samples each hypothesis' key at K points across
+the line and joins them (:func:`join_band`).
 """
 
 import math
@@ -26,11 +29,12 @@ for layer2) go out to memory and back; a chunk's stay in the CPU's caches. The s
 channels, not hypotheses, so the numbers are the same (``benchmarks/attention_layout.py``)."""
 
 
-def layout_for(channels: int, num_hypotheses: int, stride: int) -> str:
+def layout_for(channels: int, num_samples: int, stride: int) -> str:
     """The cheaper logits layout of a stage that is safe at every working resolution.
 
-    ``sampled`` samples each reference's c-channel keys at the D hypotheses of each source pixel
-    and dots them with its query: c x D values per source pixel and reference. ``similarity``
+    ``sampled`` samples each reference's c-channel keys at the S samples of each source pixel (its
+    D hypotheses, times K on a band) and dots them with its query: c x S values per source pixel
+    and reference. ``similarity``
     first dots every query with every key of a reference map of h' x w' pixels (one matrix
     product, which runs on the CPU's matrix units) and then samples that one-channel map: h' x w'
     values per source pixel. The two are equal because bilinear sampling is linear in the map
@@ -39,7 +43,22 @@ def layout_for(channels: int, num_hypotheses: int, stride: int) -> str:
     stride-32 stage (c = 128, D = 32) and no other of the released layouts.
     """
     largest_map = (MAX_SIDE // stride) ** 2
-    return "similarity" if largest_map <= channels * num_hypotheses else "sampled"
+    return "similarity" if largest_map <= channels * num_samples else "sampled"
+
+
+def join_band(logits: torch.Tensor, band: int) -> torch.Tensor:
+    """Join each hypothesis' ``band`` samples into one logit, as one softmax over hypotheses
+    joins extra hypotheses: logit_d = log sum_k exp(logit_dk), so that softmax_d(logit_d) is the
+    softmax over all D x K samples summed over k.
+
+    Args:
+        logits: [B, N, D*K, h, w] scaled dot products, hypothesis d's sample k at d*K + k.
+    Returns:
+        [B, N, D, h, w].
+    """
+    if band == 1:
+        return logits
+    return logits.unflatten(2, (-1, band)).logsumexp(dim=3)
 
 
 def sampled_logits(
@@ -49,9 +68,10 @@ def sampled_logits(
     hypotheses, ``hypotheses_per_chunk`` hypotheses at a time.
 
     Args:
-        query: [B, c, h, w]; keys: [B, N, c, h', w']; grid: [B, N, D, h, w, 2].
+        query: [B, c, h, w]; keys: [B, N, c, h', w']; grid: [B, N, S, h, w, 2] (S samples: the
+            D hypotheses, times K on a band).
     Returns:
-        [B, N, D, h, w].
+        [B, N, S, h, w].
     """
     query = query.unsqueeze(1).unsqueeze(3)  # [B, 1, c, 1, h, w]
     chunks = [
@@ -65,9 +85,9 @@ def similarity_logits(query: torch.Tensor, keys: torch.Tensor, grid: torch.Tenso
     """The same as :func:`sampled_logits`, through the similarity of every query to every key.
 
     Args:
-        query: [B, c, h, w]; keys: [B, N, c, h', w']; grid: [B, N, D, h, w, 2].
+        query: [B, c, h, w]; keys: [B, N, c, h', w']; grid: [B, N, S, h, w, 2].
     Returns:
-        [B, N, D, h, w].
+        [B, N, S, h, w].
     """
     batch, views, _, ref_height, ref_width = keys.shape
     num_depths, height, width = grid.shape[2], grid.shape[3], grid.shape[4]
@@ -131,6 +151,7 @@ class EpipolarAttention(nn.Module):
         reduction: int,
         trained_views: int,
         stride: int,
+        band: int = 1,
     ) -> None:
         super().__init__()
         att_channels = channels // reduction
@@ -144,7 +165,9 @@ class EpipolarAttention(nn.Module):
         self.scale = 1.0 / math.sqrt(att_channels)
         self.trained_views = trained_views
         """Views per training sample, source included: the view sum is scaled to its references."""
-        self.layout = layout_for(att_channels, num_hypotheses, stride)
+        self.band = band
+        """Samples per hypothesis: 1 on the line, K on a band (not a weight; :func:`join_band`)."""
+        self.layout = layout_for(att_channels, num_hypotheses * band, stride)
         """How the logits are computed (not a weight; :func:`layout_for`)."""
         self.hypotheses_per_chunk = HYPOTHESES_PER_CHUNK
         """Hypotheses at a time in the ``sampled`` layout."""
@@ -171,8 +194,9 @@ class EpipolarAttention(nn.Module):
             encoder_feature: [B, C, h, w] the source image's depth-encoder feature.
             source_feature: [B, C, h, w] the source image's feature-extractor map.
             keys: [B, N, c, h, w] the references' key maps (:meth:`reference_keys`).
-            grid: [B, N, D, h, w, 2] normalised sample positions of the D hypotheses (far to
-                near) in each reference map (``mvs2d_contract.sampling.epipolar_sampling``).
+            grid: [B, N, D*K, h, w, 2] normalised sample positions of the D hypotheses (far to
+                near; K = ``band`` samples each) in each reference map
+                (``mvs2d_contract.sampling.epipolar_sampling``).
             outside: [B, N, D, h, w] bool, hypotheses outside a reference image or behind it.
         Returns:
             [B, C, h, w] fused depth-encoder feature, and the matching logits [B, N, D, h, w]
@@ -183,7 +207,7 @@ class EpipolarAttention(nn.Module):
             logits = similarity_logits(query, keys, grid)
         else:
             logits = sampled_logits(query, keys, grid, self.hypotheses_per_chunk)
-        logits = logits * self.scale
+        logits = join_band(logits * self.scale, self.band)
         weights = logits.softmax(dim=2)
 
         # value(k) = depth_code[k] * mask_code[outside(k)]: split the weights by mask row

@@ -116,8 +116,9 @@ def read_checkpoint_metadata(path: str | Path) -> dict[str, str]:
 def config_from_metadata(metadata: dict[str, str]) -> MVS2DConfig:
     """Rebuild the config stored by :func:`save_checkpoint`."""
     fields = json.loads(metadata["config"])
-    for key in ("attention_layers", "training_resolution"):
-        fields[key] = tuple(fields[key])
+    for key in ("attention_layers", "training_resolution", "band_layers", "band_offsets"):
+        if key in fields:  # the band's fields are absent from checkpoints written before them
+            fields[key] = tuple(fields[key])
     return MVS2DConfig(**fields)
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import torch
 
 from model_export.checkpoint import CheckpointError, save_checkpoint
-from model_export.config import VARIANTS
+from model_export.config import RELEASE_VARIANTS
 from model_export.official import load_official_checkpoint
 
 
@@ -18,7 +18,7 @@ def convert_main(argv: list[str] | None = None) -> int:
         description="Convert an original MVS2D model.pth to an mvs2d safetensors checkpoint.",
     )
     parser.add_argument("--official-checkpoint", type=Path, required=True, help="model.pth")
-    parser.add_argument("--variant", required=True, choices=sorted(VARIANTS))
+    parser.add_argument("--variant", required=True, choices=sorted(RELEASE_VARIANTS))
     parser.add_argument("--out", type=Path, required=True, help="output .safetensors path")
     parser.add_argument("--fp16", action="store_true", help="store floating tensors as float16")
     args = parser.parse_args(argv)

@@ -3,6 +3,7 @@
 from dataclasses import dataclass, replace
 
 from mvs2d_contract.onnx_io import DEPTH_UNITS
+from mvs2d_contract.sampling import LINE
 
 DEPTH_CODES: tuple[str, ...] = ("learned", "cosine", "linear", "uniform")
 ATTENTION_CANDIDATES: tuple[str, ...] = ("layer2", "layer3", "layer4")
@@ -39,6 +40,14 @@ class MVS2DConfig:
     """(height, width) the variant was trained at."""
     depth_unit: str = "m"
     """Unit of depths and translations: a key of ``mvs2d_contract.onnx_io.DEPTH_UNITS``."""
+    band_layers: tuple[str, ...] = ()
+    """Attention stages that sample a band across the epipolar line rather than the line alone
+    (``mvs2d_contract.sampling``): a reference pose that is off by a degree moves the line by
+    more than a stride-8 feature cell at 480x640. None in the original release."""
+    band_offsets: tuple[float, ...] = (-1.0, 0.0, 1.0)
+    """Where a band stage samples each hypothesis: feature cells along the line's normal, 0 (the
+    line) among them. Its attention joins a hypothesis' samples as one softmax joins extra
+    hypotheses (``model_export.attention.join_band``)."""
 
     def __post_init__(self) -> None:
         if self.depth_code not in DEPTH_CODES:
@@ -56,6 +65,15 @@ class MVS2DConfig:
             )
         if self.trained_views < 2 and self.attention_layers:
             raise ValueError("a multi-view variant needs trained_views >= 2")
+        stray = [layer for layer in self.band_layers if layer not in self.attention_layers]
+        if stray:
+            raise ValueError(f"band_layers must be among attention_layers, got {stray}")
+        if 0.0 not in self.band_offsets or len(set(self.band_offsets)) != len(self.band_offsets):
+            raise ValueError(f"band_offsets must hold 0 and no repeats, got {self.band_offsets}")
+
+    def sampling_offsets(self, stage: str) -> tuple[float, ...]:
+        """The band offsets (feature cells) one attention stage samples: (0,) off the band."""
+        return self.band_offsets if stage in self.band_layers else LINE
 
 
 _SCANNET = MVS2DConfig(
@@ -68,11 +86,13 @@ _SCANNET = MVS2DConfig(
     confidence_head=False,
 )
 
-VARIANTS: dict[str, MVS2DConfig] = {
+_ROBUST = replace(
+    _SCANNET, variant="scannet_robust", attention_layers=("layer2", "layer3", "layer4")
+)
+
+RELEASE_VARIANTS: dict[str, MVS2DConfig] = {
     "scannet": _SCANNET,
-    "scannet_robust": replace(
-        _SCANNET, variant="scannet_robust", attention_layers=("layer2", "layer3", "layer4")
-    ),
+    "scannet_robust": _ROBUST,
     "demon": replace(_SCANNET, variant="demon", min_depth=0.5, max_depth=32.0, trained_views=2),
     "dtu": replace(
         _SCANNET,
@@ -87,6 +107,14 @@ VARIANTS: dict[str, MVS2DConfig] = {
     ),
     "mono": replace(_SCANNET, variant="mono", attention_layers=()),
 }
+"""The variants of the original release, whose checkpoints ``model_export.official`` reads."""
+
+VARIANTS: dict[str, MVS2DConfig] = RELEASE_VARIANTS | {
+    "scannet_robust_band": replace(_ROBUST, variant="scannet_robust_band", band_layers=("layer2",))
+}
+"""Every variant: the release's, and ``scannet_robust_band``, ``scannet_robust`` with a band of
++-1 cell at layer2 for references whose poses are off (docs/training.md, "A band across the
+epipolar line")."""
 
 
 def get_config(variant: str, **overrides: object) -> MVS2DConfig:

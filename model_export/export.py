@@ -21,7 +21,7 @@ from onnx import numpy_helper
 from torch import nn
 
 from model_export.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_metadata
-from model_export.config import VARIANTS
+from model_export.config import RELEASE_VARIANTS
 from model_export.mvs2d import MVS2D
 from model_export.official import load_official_checkpoint
 from model_export.resnet import STAGE_STRIDES
@@ -95,6 +95,7 @@ def model_metadata(model: MVS2D, training_data: str, weights: str) -> ModelMetad
         outputs=output_names(c.confidence_head, c.attention_layers),
         attention_strides=tuple(STAGE_STRIDES[name] for name in c.attention_layers),
         hypotheses=tuple(float(v) for v in model.depth_hypotheses.float()),
+        sampling_offsets=tuple(c.sampling_offsets(name) for name in c.attention_layers),
     )
 
 
@@ -275,7 +276,9 @@ def main(argv: list[str] | None = None) -> int:
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--official-checkpoint", type=Path, help="original release model.pth")
     source.add_argument("--checkpoint", type=Path, help="mvs2d safetensors checkpoint")
-    parser.add_argument("--variant", choices=sorted(VARIANTS), help="with --official-checkpoint")
+    parser.add_argument(
+        "--variant", choices=sorted(RELEASE_VARIANTS), help="with --official-checkpoint"
+    )
     parser.add_argument("--out", type=Path, required=True)
     parser.add_argument("--training-data", help="what the weights were trained on (metadata)")
     parser.add_argument(

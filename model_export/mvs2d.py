@@ -50,6 +50,7 @@ class MVS2D(nn.Module):
                     config.attention_reduction,
                     trained_views=config.trained_views,
                     stride=STAGE_STRIDES[name],
+                    band=len(config.sampling_offsets(name)),
                 )
                 for name in layers
             }
@@ -103,13 +104,15 @@ class MVS2D(nn.Module):
         depend on the cameras only).
 
         Returns:
-            [grid, outside] per stage in ``attention_layers`` order: grid [B, N, D, h, w, 2]
-            float32, outside [B, N, D, h, w] bool, on the intrinsics' device.
+            [grid, outside] per stage in ``attention_layers`` order: grid [B, N, D*K, h, w, 2]
+            float32 (K band samples per hypothesis, 1 off a band), outside [B, N, D, h, w] bool,
+            on the intrinsics' device.
         """
         feed = sampling_feed(
             tuple(self.attention),
             tuple(STAGE_STRIDES[name] for name in self.attention),
             self.depth_hypotheses.detach().cpu().double().numpy(),
+            tuple(self.config.sampling_offsets(name) for name in self.attention),
             intrinsics.detach().cpu().double().numpy(),
             ref_from_source.detach().cpu().double().numpy(),
             image_size,

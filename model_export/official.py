@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 
 from model_export.checkpoint import CheckpointError, strict_load
-from model_export.config import MVS2DConfig, get_config
+from model_export.config import RELEASE_VARIANTS, MVS2DConfig, get_config
 from model_export.mvs2d import MVS2D, inverse_depth_range
 
 FIXED_RENAMES: tuple[tuple[str, str], ...] = (
@@ -158,8 +158,12 @@ def load_official_checkpoint(
 
     Refuses (with :class:`CheckpointError`) a file that cannot be read, an object that is not a
     state dict, and a state dict with missing, unexpected or mis-shaped entries, or whose depth
-    hypotheses do not match the variant's depth range.
+    hypotheses do not match the variant's depth range, or a ``variant`` not in the release.
     """
+    if variant not in RELEASE_VARIANTS:
+        raise CheckpointError(
+            f"variant {variant!r} is not one of the original release's {sorted(RELEASE_VARIANTS)}"
+        )
     config = get_config(variant)
     if isinstance(path_or_state_dict, str | Path):
         source = str(path_or_state_dict)

@@ -41,9 +41,19 @@ from mvs2d_contract.runtime import (
 
 CALIBRATION_SEED_OFFSET = 800_000_000
 """Calibration and control scenes: seeds apart from training, validation and the test split."""
-ATTENTION_OPS = ["MatMul", "Mul", "ReduceSum", "ReduceMean", "Div", "Sub", "GridSample", "Softmax"]
+ATTENTION_OPS = [
+    "MatMul",
+    "Mul",
+    "ReduceSum",
+    "ReduceMean",
+    "Div",
+    "Sub",
+    "GridSample",
+    "Softmax",
+    "ReduceLogSumExp",
+]
 """Operation types never quantised, wherever they occur: the attention's dot products, its
-sampling and the normalisation of its logits are made of them."""
+sampling, the join of a band's samples and the normalisation of its logits are made of them."""
 
 Item = tuple[dict[str, np.ndarray], np.ndarray]
 """One control scene: the graph's feed, and the source's ground-truth depth [h, w] (0 = none)."""

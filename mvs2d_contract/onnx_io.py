@@ -3,14 +3,15 @@
 This is the only description of what passes from training (``model_export.export`` writes it) to
 serving (``service.engine`` reads it); both sides test against it.
 
-Format 3. The epipolar geometry is not in the graph: the caller computes it in float64 with
-``mvs2d_contract.sampling.epipolar_sampling`` from the metadata's ``hypotheses`` and
-``attention_strides``, so that a reduced-precision runtime (bf16, int8) cannot lose it.
+Format 4. The epipolar geometry is not in the graph: the caller computes it in float64 with
+``mvs2d_contract.sampling.epipolar_sampling`` from the metadata's ``hypotheses``,
+``attention_strides`` and ``sampling_offsets``, so that a reduced-precision runtime (bf16, int8)
+cannot lose it.
 
 Inputs (B, N, H, W dynamic; H and W multiples of :data:`SIZE_MULTIPLE`):
 ``source`` [B, 3, H, W] float32 RGB in [0, 1]; ``references`` [B, N, 3, H, W] float32; then, for
-each attention stage (``attention_layers`` order, stride s), ``grid_<stage>``
-[B, N, D, H/s, W/s, 2] float32 and ``outside_<stage>`` [B, N, D, H/s, W/s] bool. Outputs:
+each attention stage (``attention_layers`` order, stride s, K band offsets), ``grid_<stage>``
+[B, N, D*K, H/s, W/s, 2] float32 and ``outside_<stage>`` [B, N, D, H/s, W/s] bool. Outputs:
 ``depth`` [B, 1, H, W] in the depth unit; ``confidence`` [B, 1, H, W] in [0, 1]; ``uncertainty``
 [B, 1, H, W] (depth unit) where the model has the head; then ``matching_logits_<stage>``
 [B, N, D, H/s, W/s] per attention stage; then ``reference_keys_<stage>`` [B, N, c, H/s, W/s] per
@@ -22,6 +23,11 @@ that image alone. A runtime may therefore split the graph there (:func:`split_gr
 from ``references`` to the keys, one from the keys (and the rest) to the maps; it then computes an
 image's keys once and reuses them while the image serves as a reference again (format 3 adds
 these outputs; format 2 had none).
+
+Format 4 adds ``sampling_offsets``, the band each stage samples across its epipolar line (K = 1,
+the line alone, at every stage of the original release's layouts). A format-3 file is read as a
+format-4 one whose stages all sample the line alone; a format-3 reader refuses a format-4 file,
+whose grids it would build too small.
 
 The matching logits are outputs for the sake of the bf16 path: as an inner tensor, OpenVINO fuses
 the attention's dot product into a bf16 subgraph whose 8-bit logits sharpen or flatten the softmax
@@ -40,11 +46,13 @@ import onnx.utils
 from google.protobuf.message import DecodeError
 
 from mvs2d_contract.errors import ContractError
-from mvs2d_contract.sampling import epipolar_sampling
+from mvs2d_contract.sampling import LINE, epipolar_sampling
 
-FORMAT_VERSION = "3"
-OPTIONAL_PROPS = ("working_resolution",)
-"""Metadata keys a format-2 file may lack (added after the format; their absence means empty)."""
+FORMAT_VERSION = "4"
+READABLE_FORMATS: tuple[str, ...] = ("3", FORMAT_VERSION)
+OPTIONAL_PROPS = ("working_resolution", "sampling_offsets")
+"""Metadata keys an older file may lack: ``working_resolution`` (absent: empty) and, in format 3,
+``sampling_offsets`` (absent: the line alone at every stage)."""
 SIZE_MULTIPLE = 32
 MAX_SIDE = 2048
 """The largest working-resolution side (pixels) a model is run at; the exporter sizes the
@@ -98,7 +106,8 @@ def output_meaning(name: str) -> str:
         )
     return (
         "scaled dot products of the source's queries with the reference keys sampled at each "
-        "hypothesis, before the softmax over hypotheses: [B, N, D, H/s, W/s]"
+        "hypothesis (on a band, its samples joined by log-sum-exp), before the softmax over "
+        "hypotheses: [B, N, D, H/s, W/s]"
     )
 
 
@@ -148,6 +157,9 @@ class ModelMetadata:
     hypotheses: tuple[float, ...]
     """The D depth hypotheses the graph's grids must be built from, far to near, exactly as the
     network holds them (float32 values; a checkpoint stored in fp16 rounds them)."""
+    sampling_offsets: tuple[tuple[float, ...], ...]
+    """Per attention stage, the band offsets (feature cells across the epipolar line, 0 among
+    them) its grid is built with; ``(0.0,)``: the line alone."""
     quantization: str = "none"
     validation: dict = field(default_factory=dict)
     """Reduced-precision paths measured against fp32: ``"provider/precision"`` -> record
@@ -173,6 +185,7 @@ class ModelMetadata:
         props["attention_layers"] = ",".join(self.attention_layers)
         props["attention_strides"] = ",".join(str(v) for v in self.attention_strides)
         props["hypotheses"] = json.dumps(list(self.hypotheses))
+        props["sampling_offsets"] = json.dumps([list(v) for v in self.sampling_offsets])
         props["validation"] = json.dumps(self.validation, sort_keys=True)
         props["working_resolution"] = json.dumps(self.working_resolution, sort_keys=True)
         props["output_meanings"] = json.dumps({k: output_meaning(k) for k in self.outputs})
@@ -181,21 +194,23 @@ class ModelMetadata:
     @classmethod
     def from_props(cls, props: dict[str, str]) -> "ModelMetadata":
         """Parse and validate metadata_props; raises :class:`ContractError` naming the key."""
-        if "format_version" in props and props["format_version"] != FORMAT_VERSION:
+        version = props.get("format_version")
+        if version is not None and version not in READABLE_FORMATS:
             raise ContractError(
-                f"model format_version is {props['format_version']!r}; this build reads "
-                f"{FORMAT_VERSION!r} (re-export the checkpoint with this build's mvs2d-export)"
+                f"model format_version is {version!r}; this build reads {list(READABLE_FORMATS)} "
+                "(re-export the checkpoint with this build's mvs2d-export)"
             )
-        missing = [
-            k for k in cls.__dataclass_fields__ if k not in props and k not in OPTIONAL_PROPS
-        ]
+        optional = OPTIONAL_PROPS if version != FORMAT_VERSION else ("working_resolution",)
+        missing = [k for k in cls.__dataclass_fields__ if k not in props and k not in optional]
         if missing:
             raise ContractError(f"model metadata lacks {missing} (is it an mvs2d export?)")
         try:
             height, width = (int(v) for v in props["training_resolution"].split("x"))
+            layers = tuple(v for v in props["attention_layers"].split(",") if v)
+            line_only = json.dumps([list(LINE)] * len(layers))
             metadata = cls(
                 variant=props["variant"],
-                attention_layers=tuple(v for v in props["attention_layers"].split(",") if v),
+                attention_layers=layers,
                 min_depth=float(props["min_depth"]),
                 max_depth=float(props["max_depth"]),
                 depth_unit=props["depth_unit"],
@@ -207,6 +222,10 @@ class ModelMetadata:
                 outputs=tuple(props["outputs"].split(",")),
                 attention_strides=tuple(int(v) for v in props["attention_strides"].split(",") if v),
                 hypotheses=tuple(float(v) for v in json.loads(props["hypotheses"])),
+                sampling_offsets=tuple(
+                    tuple(float(v) for v in stage)
+                    for stage in json.loads(props.get("sampling_offsets", line_only))
+                ),
                 quantization=props["quantization"],
                 validation=json.loads(props["validation"]),
                 working_resolution=json.loads(props.get("working_resolution", "{}")),
@@ -223,6 +242,13 @@ class ModelMetadata:
             )
         if len(metadata.attention_strides) != len(metadata.attention_layers):
             raise ContractError("model attention_strides do not match its attention_layers")
+        if len(metadata.sampling_offsets) != len(metadata.attention_layers) or not all(
+            0.0 in stage and len(set(stage)) == len(stage) for stage in metadata.sampling_offsets
+        ):
+            raise ContractError(
+                f"model sampling_offsets {[list(v) for v in metadata.sampling_offsets]} are not "
+                "one list per attention stage, each with 0 and no repeats"
+            )
         if len(metadata.hypotheses) != metadata.num_hypotheses:
             raise ContractError(
                 f"model lists {len(metadata.hypotheses)} hypotheses, not {metadata.num_hypotheses}"
@@ -322,24 +348,27 @@ def sampling_feed(
     attention_layers: tuple[str, ...],
     attention_strides: tuple[int, ...],
     hypotheses: np.ndarray | tuple[float, ...],
+    sampling_offsets: tuple[tuple[float, ...], ...],
     intrinsics: np.ndarray,
     ref_from_source: np.ndarray,
     image_size: tuple[int, int],
 ) -> dict[str, np.ndarray]:
     """The graph's grid and outside inputs for one batch of cameras, in graph order (empty for
-    ``mono``). The first three arguments are the model's (its metadata's fields of those names).
+    ``mono``). The first four arguments are the model's (its metadata's fields of those names).
 
     Args:
         hypotheses: [D] depths in the model's depth unit, far to near.
+        sampling_offsets: per stage, its band offsets in feature cells.
         intrinsics: [B, N+1, 3, 3] pixels at ``image_size``, source first.
         ref_from_source: [B, N, 4, 4] in the model's depth unit (float64 preferred).
         image_size: (H, W) of the network's input images.
     """
     feed = {}
-    for stage, stride in zip(attention_layers, attention_strides, strict=True):
+    stages = zip(attention_layers, attention_strides, sampling_offsets, strict=True)
+    for stage, stride, offsets in stages:
         grid, outside = sampling_names(stage)
         feed[grid], feed[outside] = epipolar_sampling(
-            intrinsics, ref_from_source, np.asarray(hypotheses), stride, image_size
+            intrinsics, ref_from_source, np.asarray(hypotheses), stride, image_size, offsets
         )
     return feed
 
@@ -363,6 +392,7 @@ def graph_feed(
         metadata.attention_layers,
         metadata.attention_strides,
         metadata.hypotheses,
+        metadata.sampling_offsets,
         intrinsics,
         ref_from_source,
         source.shape[-2:],

@@ -313,6 +313,7 @@ class DepthEngine:
                 self.metadata.attention_layers,
                 self.metadata.attention_strides,
                 self.metadata.hypotheses,
+                self.metadata.sampling_offsets,
                 np.stack(k_resized)[None],
                 ref_from_source(world_to_camera)[None],
                 size,

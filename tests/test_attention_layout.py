@@ -1,11 +1,13 @@
 """The matching logits' two layouts and the chunking give the numbers of the plain definition:
 dot each source pixel's query with the reference keys bilinearly sampled at its hypotheses."""
 
+from dataclasses import replace
+
 import pytest
 import torch
 import torch.nn.functional as F
 
-from model_export.attention import layout_for, sampled_logits, similarity_logits
+from model_export.attention import join_band, layout_for, sampled_logits, similarity_logits
 from model_export.config import VARIANTS
 from model_export.mvs2d import MVS2D
 
@@ -76,3 +78,28 @@ def test_similarity_is_chosen_only_where_its_largest_map_fits_the_sampled_memory
         "scannet": {"layer2": "sampled"},
         "scannet_robust": {"layer2": "sampled", "layer3": "sampled", "layer4": "similarity"},
     }
+
+
+def test_a_band_joins_its_samples_as_one_softmax_over_all_of_them() -> None:
+    """softmax over hypotheses of the joined logits = the softmax over every band sample, summed
+    over each hypothesis' samples; a band of 1 leaves the logits as they are (the release)."""
+    logits = torch.randn(BATCH, VIEWS, DEPTHS * 3, HEIGHT, WIDTH) * 4
+    joined = join_band(logits, 3)
+    assert joined.shape == (BATCH, VIEWS, DEPTHS, HEIGHT, WIDTH)
+    over_samples = logits.softmax(dim=2).unflatten(2, (DEPTHS, 3)).sum(3)
+    torch.testing.assert_close(joined.softmax(dim=2), over_samples, rtol=1e-5, atol=1e-6)
+    assert join_band(logits, 1) is logits
+
+
+def test_the_band_variant_samples_three_times_at_layer2_only() -> None:
+    model = MVS2D(VARIANTS["scannet_robust_band"])
+    assert {stage: m.band for stage, m in model.attention.items()} == {
+        "layer2": 3,
+        "layer3": 1,
+        "layer4": 1,
+    }
+    assert set(model.state_dict()) == set(MVS2D(VARIANTS["scannet_robust"]).state_dict())
+    with pytest.raises(ValueError, match="band_layers must be among attention_layers"):
+        replace(VARIANTS["scannet"], band_layers=("layer3",))
+    with pytest.raises(ValueError, match="band_offsets must hold 0"):
+        replace(VARIANTS["scannet"], band_layers=("layer2",), band_offsets=(-1.0, 1.0))

@@ -28,6 +28,11 @@ def test_a_good_file_loads(saved: Path) -> None:
     assert load_official_checkpoint(saved, "scannet").config.variant == "scannet"
 
 
+def test_a_variant_the_release_does_not_have_is_refused(saved: Path) -> None:
+    with pytest.raises(CheckpointError, match="'scannet_robust_band' is not one of the original"):
+        load_official_checkpoint(saved, "scannet_robust_band")
+
+
 def test_a_data_parallel_prefix_is_unwrapped(tmp_path: Path, good_state: dict) -> None:
     path = tmp_path / "dp.pth"
     torch.save({"state_dict": {f"module.{k}": v for k, v in good_state.items()}}, path)

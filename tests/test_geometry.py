@@ -170,3 +170,34 @@ def test_pose_noise_moves_references_by_exactly_what_is_asked() -> None:
         centre = lambda p: -p[:3, :3].T @ p[:3, 3]  # noqa: E731
         moved = np.linalg.norm(centre(noisy[view]) - centre(poses[view]))
         assert abs(angle - 1.0) < 1e-6 and abs(moved - 0.02) < 1e-9
+
+
+def test_a_band_lies_across_the_epipolar_line_by_its_offsets_in_cells() -> None:
+    """Each band sample is its hypothesis' point on the line moved by c feature cells along the
+    line's normal (the direction towards far depths turned by +90 degrees); the sample at 0 is
+    the line's own grid, and the outside mask is the line's."""
+    from model_export.export import random_inputs
+    from mvs2d_contract.sampling import epipolar_sampling
+
+    _, _, k, transforms = random_inputs(2, 192, 256, seed=5)
+    hypotheses = 1.0 / np.linspace(1 / 10.1, 1 / 0.3, 32)
+    offsets = (-1.5, 0.0, 1.0)
+    line, line_outside = epipolar_sampling(k, transforms, hypotheses, 8, (192, 256))
+    band, outside = epipolar_sampling(k, transforms, hypotheses, 8, (192, 256), offsets)
+    assert band.shape == (1, 2, 96, 24, 32, 2) and outside.shape == (1, 2, 32, 24, 32)
+    np.testing.assert_array_equal(band[:, :, 1::3], line)
+    np.testing.assert_array_equal(outside, line_outside)
+
+    cells = lambda g: (g.astype(np.float64) + 1) * np.array([31, 23]) / 2  # noqa: E731
+    points = cells(band).reshape(1, 2, 32, 3, 24, 32, 2)
+    far, near = points[:, :, 0, 1], points[:, :, -1, 1]
+    towards_far = far - near
+    towards_far /= np.linalg.norm(towards_far, axis=-1, keepdims=True)
+    normal = np.stack([-towards_far[..., 1], towards_far[..., 0]], axis=-1)
+    inside = (np.abs(band.reshape(points.shape)) <= 1).all(-1).all(3)  # [1, 2, 32, 24, 32]
+    inside &= inside[:, :, :1] & inside[:, :, -1:]  # the line's direction is known there
+    assert inside.mean() > 0.2
+    for index, offset in enumerate(offsets):
+        moved = points[:, :, :, index] - points[:, :, :, 1]
+        expected = offset * np.broadcast_to(normal[:, :, None], moved.shape)
+        np.testing.assert_allclose(moved[inside], expected[inside], atol=1e-4)

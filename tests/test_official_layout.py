@@ -10,8 +10,8 @@ from fixtures import deterministic_official_state_dict, layouts, needs_shared
 
 pytestmark = needs_shared
 
-VARIANTS = sorted(config.VARIANTS)
-"""Ours; the fixture's layouts must be exactly these (checked below)."""
+VARIANTS = sorted(config.RELEASE_VARIANTS)
+"""The release's; the fixture's layouts must be exactly these (checked below)."""
 
 
 def test_the_fixture_has_a_layout_for_each_of_our_variants() -> None:

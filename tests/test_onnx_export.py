@@ -74,6 +74,31 @@ def test_one_file_serves_any_view_count_and_size(exported_models) -> None:
         np.testing.assert_allclose(confidence, expected["confidence"].numpy(), rtol=0, atol=1e-3)
 
 
+def test_a_band_model_carries_its_offsets_and_computes_what_the_network_does(
+    exported_models,
+) -> None:
+    """The band variant's file says which offsets its grids need; fed grids built from them, it
+    gives the network's depth, and its layer2 grid has 3 samples per hypothesis."""
+    model = deterministic_model("scannet_robust_band")
+    path = exported_models("scannet_robust_band")
+    graph = onnx.load(str(path))
+    metadata = ModelMetadata.from_props({p.key: p.value for p in graph.metadata_props})
+    assert metadata.sampling_offsets == ((-1.0, 0.0, 1.0), (0.0,), (0.0,))
+    grid = next(i for i in graph.graph.input if i.name == "grid_layer2")
+    assert grid.type.tensor_type.shape.dim[2].dim_value == 96
+    s = session(path)
+    for references, height, width in [(2, 96, 128), (3, 160, 224)]:
+        inputs = random_inputs(references, height, width, seed=height)
+        depth, logits = s.run(["depth", "matching_logits_layer2"], session_feed(s, inputs))
+        with torch.inference_mode():
+            expected = model(*(torch.from_numpy(x) for x in inputs))
+        assert logits.shape == (1, references, 32, height // 8, width // 8)
+        # Deterministic weights give depths of a few hundred here; scannet_robust without the
+        # band differs from its network by the same 1e-5 of that.
+        scale = np.abs(expected["depth"].numpy()).max()
+        np.testing.assert_allclose(depth, expected["depth"].numpy(), rtol=0, atol=3e-5 * scale)
+
+
 def test_graph_contract(exported_models) -> None:
     graph = onnx.load(str(exported_models("dtu")))
     assert graph.opset_import[0].version >= 17
@@ -133,8 +158,19 @@ def test_metadata_is_validated() -> None:
         ("depth", "confidence", "matching_logits_layer2", "reference_keys_layer2"),
         (8,),
         tuple(range(1, 33)),
+        ((-1.0, 0.0, 1.0),),
     ).to_props()
     assert ModelMetadata.from_props(good).training_resolution == (192, 256)
+    assert ModelMetadata.from_props(good).sampling_offsets == ((-1.0, 0.0, 1.0),)
+    # A format-3 file has no sampling_offsets: every stage samples the line alone. In format 4
+    # they are required.
+    format3 = {k: v for k, v in good.items() if k != "sampling_offsets"} | {"format_version": "3"}
+    assert ModelMetadata.from_props(format3).sampling_offsets == ((0.0,),)
+    with pytest.raises(ContractError, match=r"lacks \['sampling_offsets'\]"):
+        ModelMetadata.from_props({k: v for k, v in good.items() if k != "sampling_offsets"})
+    for offsets in ("[[-1.0, 1.0]]", "[[0.0, 0.0]]", "[[0.0], [0.0]]"):
+        with pytest.raises(ContractError, match="sampling_offsets .* one list per attention stage"):
+            ModelMetadata.from_props(dict(good, sampling_offsets=offsets))
     with pytest.raises(ContractError, match=r"lacks \['variant'\]"):
         ModelMetadata.from_props({k: v for k, v in good.items() if k != "variant"})
     with pytest.raises(ContractError, match="format_version is '9'"):
