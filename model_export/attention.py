@@ -51,6 +51,10 @@ def join_band(logits: torch.Tensor, band: int) -> torch.Tensor:
     joins extra hypotheses: logit_d = log sum_k exp(logit_dk), so that softmax_d(logit_d) is the
     softmax over all D x K samples summed over k.
 
+    Written out as max + log sum exp(x - max), not ``torch.logsumexp``: OpenVINO 2026.4's ONNX
+    reader turns the latter's ReduceLogSumExp into a scalar and refuses the graph. The max carries
+    no gradient (the function does not depend on it).
+
     Args:
         logits: [B, N, D*K, h, w] scaled dot products, hypothesis d's sample k at d*K + k.
     Returns:
@@ -58,7 +62,9 @@ def join_band(logits: torch.Tensor, band: int) -> torch.Tensor:
     """
     if band == 1:
         return logits
-    return logits.unflatten(2, (-1, band)).logsumexp(dim=3)
+    samples = logits.unflatten(2, (-1, band))  # [B, N, D, K, h, w]
+    peak = samples.detach().amax(dim=3, keepdim=True)
+    return peak.squeeze(3) + (samples - peak).exp().sum(dim=3).log()
 
 
 def sampled_logits(

@@ -50,7 +50,9 @@ ATTENTION_OPS = [
     "Sub",
     "GridSample",
     "Softmax",
-    "ReduceLogSumExp",
+    "ReduceMax",
+    "Exp",
+    "Log",
 ]
 """Operation types never quantised, wherever they occur: the attention's dot products, its
 sampling, the join of a band's samples and the normalisation of its logits are made of them."""

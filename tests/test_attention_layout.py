@@ -88,6 +88,10 @@ def test_a_band_joins_its_samples_as_one_softmax_over_all_of_them() -> None:
     assert joined.shape == (BATCH, VIEWS, DEPTHS, HEIGHT, WIDTH)
     over_samples = logits.softmax(dim=2).unflatten(2, (DEPTHS, 3)).sum(3)
     torch.testing.assert_close(joined.softmax(dim=2), over_samples, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(joined, logits.unflatten(2, (DEPTHS, 3)).logsumexp(3))
+    logits.requires_grad_(True)
+    (grad,) = torch.autograd.grad((join_band(logits, 3) * 1.0).sum(), logits)
+    torch.testing.assert_close(grad, logits.unflatten(2, (DEPTHS, 3)).softmax(3).flatten(2, 3))
     assert join_band(logits, 1) is logits
 
 

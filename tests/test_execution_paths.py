@@ -87,6 +87,29 @@ def test_openvinos_own_runtime_reproduces_the_goldens(name: str, official_models
         _assert_reproduces_golden(session, name, read_metadata(model), precision)
 
 
+@pytest.mark.parametrize("path", FLOAT_PATHS[1:], ids=str)
+def test_a_band_model_runs_on_every_path_as_on_the_cpu_provider(
+    path: ExecutionPath, exported_models
+) -> None:
+    """The band's join (``model_export.attention.join_band``) compiles on OpenVINO too and
+    computes what the CPU provider does: fp32 within 1e-4 of the depth's spread (deterministic
+    weights give depths of a few hundred), bf16 within :data:`BF16_MEDIAN_X_SPREAD` on the median."""
+    from model_export.export import random_inputs
+
+    model = exported_models("scannet_robust_band")
+    metadata = read_metadata(model)
+    _skip_unless_available(path, metadata)
+    feed = network_feed(metadata, random_inputs(2, 96, 128, seed=7))
+    cpu = create_session(str(model), FLOAT_PATHS[0], session_options(FLOAT_PATHS[0], 0))
+    expected = cpu.run(["depth"], feed)[0]
+    depth = create_session(str(model), path, session_options(path, 0)).run(["depth"], feed)[0]
+    spread = expected.std()
+    if path.precision == "fp32":
+        assert np.abs(depth - expected).max() <= 1e-4 * spread
+    else:
+        assert np.median(np.abs(depth - expected)) <= BF16_MEDIAN_X_SPREAD * spread
+
+
 def test_bf16_keeps_the_bundled_models_accuracy() -> None:
     """The trained model on the sample scene: bf16 AbsRel within 1% of fp32 (the geometry is
     computed in float64 outside the graph; in-graph bf16 geometry lost ~37% here)."""
