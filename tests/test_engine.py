@@ -184,3 +184,33 @@ def test_the_engine_runs_without_torch(exported_models, frames: dict, tmp_path: 
     )
     assert done.returncode == 0, done.stderr
     assert "depth (480, 640)" in done.stdout
+
+
+def test_a_band_model_serves_what_its_network_computes(exported_models) -> None:
+    """The engine builds a format-4 model's grids with its ``sampling_offsets``: on images
+    already at the working resolution it answers the network's depth."""
+    import torch
+
+    from model_export.export import random_inputs
+
+    from fixtures import deterministic_model
+
+    source, references, k, ref_from_source = random_inputs(2, 96, 128, seed=11)
+    engine = DepthEngine(exported_models("scannet_robust_band"), EngineOptions(warmup=False))
+    views = [source[0], *references[0]]
+    result = engine.estimate(
+        DepthQuery(
+            views[0].transpose(1, 2, 0),
+            [view.transpose(1, 2, 0) for view in views[1:]],
+            k[0, 0],
+            np.concatenate([np.eye(4)[None], ref_from_source[0]]),  # the source camera is the world
+            "world_to_camera",
+            working_resolution=(96, 128),
+        )
+    )
+    with torch.inference_mode():
+        inputs = (source, references, k, ref_from_source)
+        expected = deterministic_model("scannet_robust_band")(*map(torch.from_numpy, inputs))
+    expected = expected["depth"][0, 0].numpy()
+    # Deterministic weights give depths of a few hundred: the bound is relative to them.
+    assert np.abs(result.depth - expected).max() <= 3e-5 * np.abs(expected).max()
