@@ -122,6 +122,10 @@ class ModelInfo(BaseModel):
     depth_range: list[float]
     depth_unit: str
     num_hypotheses: int
+    sampling_offsets: dict[str, list[float]] = Field(
+        description="per attention stage, where its epipolar sampling reads each hypothesis: "
+        "feature cells across the line ([0]: the line alone; more: a band)"
+    )
     trained_views: int
     training_resolution: list[int]
     default_working_resolution: list[int] = Field(

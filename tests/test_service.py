@@ -114,6 +114,7 @@ def test_model_health_and_metrics(server) -> None:
         info["variant"] == "scannet"
         and info["depth_range"] == [0.3, 10.1]
         and info["trained_views"] == 3
+        and info["sampling_offsets"] == {"layer2": [0.0]}
     )
     # no measured default: the training resolution
     assert info["default_working_resolution"] == info["training_resolution"]

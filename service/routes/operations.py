@@ -37,6 +37,10 @@ async def model_info(state: State) -> ModelInfo:
         depth_range=[m.min_depth, m.max_depth],
         depth_unit=m.depth_unit,
         num_hypotheses=m.num_hypotheses,
+        sampling_offsets={
+            stage: list(offsets)
+            for stage, offsets in zip(m.attention_layers, m.sampling_offsets, strict=True)
+        },
         trained_views=m.trained_views,
         training_resolution=list(m.training_resolution),
         default_working_resolution=list(m.default_resolution),
