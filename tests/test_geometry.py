@@ -201,3 +201,17 @@ def test_a_band_lies_across_the_epipolar_line_by_its_offsets_in_cells() -> None:
         moved = points[:, :, :, index] - points[:, :, :, 1]
         expected = offset * np.broadcast_to(normal[:, :, None], moved.shape)
         np.testing.assert_allclose(moved[inside], expected[inside], atol=1e-4)
+
+
+def test_a_line_without_direction_gets_the_vertical_normal() -> None:
+    """No baseline: every hypothesis lands on the same point, the line has no direction, and the
+    band is laid out along y (the module's rule), c cells from the point."""
+    from mvs2d_contract.sampling import epipolar_sampling
+
+    k = np.array([[100.0, 0, 64], [0, 100.0, 48], [0, 0, 1]])
+    views = np.repeat(k[None, None], 2, axis=1)
+    grid, _ = epipolar_sampling(
+        views, np.eye(4)[None, None], np.array([5.0, 2.0]), 8, (96, 128), (-1.0, 0.0, 2.0)
+    )
+    cells = (grid[0, 0, :3, 5, 7].astype(np.float64) + 1) * np.array([15, 11]) / 2
+    np.testing.assert_allclose(cells, [[7, 4], [7, 5], [7, 7]], atol=1e-5)
