@@ -36,8 +36,8 @@ def layout_for(channels: int, num_samples: int, stride: int) -> str:
     D hypotheses, times K on a band) and dots them with its query: c x S values per source pixel
     and reference. ``similarity`` first dots every query with every key of a reference map of
     h' x w' pixels (one matrix product, which runs on the CPU's matrix units) and then samples
-    that one-channel map: h' x w' values per source pixel. The two are equal because bilinear sampling is linear in the map
-    (zero padding included). ``similarity`` is chosen where it needs no more memory than
+    that one-channel map: h' x w' values per source pixel. The two are equal because bilinear
+    sampling is linear in the map (zero padding included). ``similarity`` is chosen where it needs no more memory than
     ``sampled`` even for the largest map (``MAX_SIDE`` / stride on each side): for ResNet-18's
     stride-32 stage (c = 128, D = 32) and no other of the released layouts.
     """
