@@ -23,7 +23,7 @@ from model_export.checkpoint import load_checkpoint
 from model_export.data.pose_noise import perturb_references
 from model_export.data.synthetic import SyntheticDataset
 from model_export.inputs import network_inputs
-from model_export.metrics import METRIC_NAMES, depth_metrics, mean_metrics
+from model_export.metrics import METRIC_NAMES, depth_metrics, mean_metrics, median_abs_rel
 from model_export.mvs2d import MVS2D, inverse_depth_range
 from model_export.official import load_official_checkpoint
 from model_export.plane_sweep import plane_sweep_depth
@@ -219,13 +219,24 @@ class Method:
         )
 
 
+TABLE_COLUMNS: tuple[str, ...] = (*METRIC_NAMES, "abs_rel_median")
+"""A row's columns: the mean of each metric over the images, then the median AbsRel."""
+
+
+def row_metrics(per_sample: list[dict[str, float]]) -> dict[str, float]:
+    """A table row's values (:data:`TABLE_COLUMNS`) from its images' metrics."""
+    return {**mean_metrics(per_sample), "abs_rel_median": median_abs_rel(per_sample)}
+
+
 def format_table(rows: list[tuple[str, str, dict[str, float]]]) -> str:
-    """A Markdown table: method, dataset, then every metric."""
-    header = "| method | data | " + " | ".join(METRIC_NAMES) + " |"
-    lines = [header, "|" + " --- |" * (len(METRIC_NAMES) + 2)]
+    """A Markdown table: method, dataset, then :data:`TABLE_COLUMNS`."""
+    header = "| method | data | " + " | ".join(TABLE_COLUMNS) + " |"
+    lines = [header, "|" + " --- |" * (len(TABLE_COLUMNS) + 2)]
     for method, data, metrics in rows:
         lines.append(
-            f"| {method} | {data} | " + " | ".join(f"{metrics[n]:.3f}" for n in METRIC_NAMES) + " |"
+            f"| {method} | {data} | "
+            + " | ".join(f"{metrics[n]:.3f}" for n in TABLE_COLUMNS)
+            + " |"
         )
     return "\n".join(lines)
 
@@ -276,11 +287,11 @@ def _method_rows(
                 if of_kind:
                     groups[f"synthetic test, {kind} scenes ({len(of_kind)})"] = of_kind
         for label, group in groups.items():
-            rows.append((method.name, label + suffix, mean_metrics([m for _, m in group])))
+            rows.append((method.name, label + suffix, row_metrics([m for _, m in group])))
     for folder in args.scannet:
         samples = scannet_folder(folder, args.frames[0], args.frames[1:], args.pose_convention)
-        metrics = evaluate(method.predict, samples, size, method.depth_range, noise)
-        rows.append((method.name, folder.name + suffix, metrics))
+        scored = per_sample_metrics(method.predict, samples, size, method.depth_range, noise)
+        rows.append((method.name, folder.name + suffix, row_metrics([m for _, m in scored])))
     return rows
 
 

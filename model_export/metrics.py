@@ -57,3 +57,10 @@ def depth_metrics(
 def mean_metrics(per_sample: list[dict[str, float]]) -> dict[str, float]:
     """Average of per-image metrics (the paper averages per image), NaN samples skipped."""
     return {name: float(np.nanmean([m[name] for m in per_sample])) for name in METRIC_NAMES}
+
+
+def median_abs_rel(per_sample: list[dict[str, float]]) -> float:
+    """The median over images of the per-image AbsRel, NaN samples skipped. Beside the mean it
+    shows whether a change moved most images or a few: one badly wrong scene can move a small
+    split's mean more than every other scene together."""
+    return float(np.nanmedian([m["abs_rel"] for m in per_sample]))

@@ -45,6 +45,9 @@ def test_eval_table_and_json(tmp_path: Path, capsys) -> None:
     assert sweep["abs_rel"] < 0.8 and sweep["delta_1.25"] > 0.35
     assert sweep["delta_1.25"] > random_net["delta_1.25"]
     assert all(np.isfinite(r["rmse"]) for r in rows)
+    # one image per row: its median AbsRel is its AbsRel
+    assert all(r["abs_rel_median"] == r["abs_rel"] for r in rows)
+    assert "| abs_rel_median |" in table
 
 
 def test_eval_runs_an_exported_model_on_an_execution_path(tmp_path: Path, capsys) -> None:

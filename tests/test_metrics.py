@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from model_export.metrics import METRIC_NAMES, depth_metrics, mean_metrics
+from model_export.metrics import METRIC_NAMES, depth_metrics, mean_metrics, median_abs_rel
 
 
 def test_hand_computed_case() -> None:
@@ -29,6 +29,18 @@ def test_no_valid_pixels_gives_nan_and_mean_skips_it() -> None:
     assert all(math.isnan(empty[name]) for name in METRIC_NAMES)
     full = depth_metrics(np.ones(3), np.ones(3), 0.5, 10)
     assert mean_metrics([empty, full])["abs_rel"] == 0.0
+
+
+def test_median_abs_rel_is_not_moved_by_one_wrong_image() -> None:
+    """Three good images and one far off: the mean follows the bad one, the median does not;
+    an image without valid pixels (NaN) is skipped."""
+    gt = np.ones(4)
+    good = [depth_metrics(gt * s, gt, 0.1, 10) for s in (1.1, 1.2, 1.3)]
+    wrong = depth_metrics(gt * 5, gt, 0.1, 10)
+    empty = depth_metrics(np.ones(3), np.zeros(3), 0.5, 10)
+    images = [*good, wrong, empty]
+    assert median_abs_rel(images) == pytest.approx(0.25)  # of 0.1, 0.2, 0.3, 4.0
+    assert mean_metrics(images)["abs_rel"] == pytest.approx(4.6 / 4)
 
 
 def test_the_client_computes_the_same_metrics() -> None:
