@@ -31,9 +31,9 @@ def test_no_valid_pixels_gives_nan_and_mean_skips_it() -> None:
     assert mean_metrics([empty, full])["abs_rel"] == 0.0
 
 
-def test_median_abs_rel_is_not_moved_by_one_wrong_image() -> None:
-    """Three good images and one far off: the mean follows the bad one, the median does not;
-    an image without valid pixels (NaN) is skipped."""
+def test_median_abs_rel_stays_among_the_good_images() -> None:
+    """Three good images and one far off: the mean follows the bad one, the median stays among
+    the good ones; an image without valid pixels (NaN) is skipped."""
     gt = np.ones(4)
     good = [depth_metrics(gt * s, gt, 0.1, 10) for s in (1.1, 1.2, 1.3)]
     wrong = depth_metrics(gt * 5, gt, 0.1, 10)
