@@ -131,14 +131,16 @@ def write_folder(root: Path, sequence: dict) -> None:
 def run_client(args: list[str]) -> tuple[str, float]:
     """``mvs2d-client ARGS`` in process: its stdout and seconds (frames that fail, such as a
     frame with no reference, are printed and left out)."""
-    out = io.StringIO()
+    out, err = io.StringIO(), io.StringIO()
     started = time.perf_counter()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(io.StringIO()):
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         code = client_main(args)
     for line in re.findall(r"^  failed .*$", out.getvalue(), re.MULTILINE):
         print(f"  ({line.strip()})")
     if code not in (0, 1) or "frames written" not in out.getvalue():
-        raise RuntimeError(f"mvs2d-client {' '.join(args)} exited {code}: {out.getvalue()}")
+        raise RuntimeError(
+            f"mvs2d-client {' '.join(args)} exited {code}: {out.getvalue()}{err.getvalue()}"
+        )
     return out.getvalue(), time.perf_counter() - started
 
 
