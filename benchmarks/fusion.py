@@ -3,10 +3,11 @@ geometry, on rendered scan sequences and on the real ScanNet frames; and fusion'
 a long sequence.
 
     python benchmarks/fusion.py [--frames 20] [--seeds 7007,7008] [--size 480x640]
-        [--model M.onnx] [--parts rendered,real,memory]
+        [--model M.onnx] [--working-resolution HxW] [--parts rendered,real,memory]
 
 Each rendered sequence (``model_export.data.sequences``: a camera panning along a room) is
-scanned by ``mvs2d-client scan`` against a live server on the bundled model, then:
+scanned by ``mvs2d-client scan`` against a live server on the bundled model (at its default
+working resolution, or ``--working-resolution``), then:
 - raw: every pixel of every frame back-projected;
 - fusion: ``mvs2d-client scan --fuse`` with its defaults and a few other thresholds;
 - TSDF: the mesh's vertices (``--mesh`` defaults) from the fusion-filtered depth.
@@ -145,21 +146,19 @@ def run_client(args: list[str]) -> tuple[str, float]:
 
 
 def methods(
-    url: str, folder: Path, out: Path, frames: list[str], k: np.ndarray, poses, convention: str
+    server: list[str],
+    folder: Path,
+    out: Path,
+    frames: list[str],
+    k: np.ndarray,
+    poses,
+    convention: str,
 ) -> dict:
     """Each method's world points [M, 3] and seconds, after scanning ``folder`` (poses in
-    ``convention``; ``poses`` world-to-camera) into ``out``."""
-    scan = [
-        "--server",
-        url,
-        "scan",
-        str(folder),
-        "--out",
-        str(out),
-        "--pose-convention",
-        convention,
-    ]
-    _, scan_seconds = run_client(scan)
+    ``convention``; ``poses`` world-to-camera) into ``out``; ``server``: the client's options
+    before ``scan`` and the request's after it (:func:`client_options`)."""
+    scan = [*server, str(folder), "--out", str(out), "--pose-convention", convention]
+    printed, scan_seconds = run_client(scan)
     started = time.perf_counter()
     done = [
         (name, pose)
@@ -175,8 +174,15 @@ def methods(
         found[name] = (read_ply_points(out / "fused.ply"), seconds)
     _, seconds = run_client([*scan, "--mesh"])
     found["TSDF mesh (--mesh defaults)"] = (read_ply_points(out / "mesh.ply"), seconds)
-    print(f"  scan: {scan_seconds:.1f} s for {len(frames)} frames")
+    resolution = re.search(r"working resolution [^\n]*", printed)
+    print(f"  scan: {scan_seconds:.1f} s for {len(frames)} frames, {resolution.group(0)}")
     return found
+
+
+def client_options(url: str, working_resolution: str | None) -> list[str]:
+    """``mvs2d-client --server URL scan`` with ``--working-resolution`` where given."""
+    request = ["--working-resolution", working_resolution] if working_resolution else []
+    return ["--server", url, "scan", *request]
 
 
 def print_table(rows: list[tuple[str, dict, float]]) -> None:
@@ -187,7 +193,9 @@ def print_table(rows: list[tuple[str, dict, float]]) -> None:
         print(f"  {name:24} {values} {score['points']:8d} {seconds:6.1f}")
 
 
-def rendered(url: str, seeds: list[int], frames: int, size: tuple[int, int], work: Path) -> dict:
+def rendered(
+    server: list[str], seeds: list[int], frames: int, size: tuple[int, int], work: Path
+) -> dict:
     results = {}
     for seed in seeds:
         sequence = render_sequence(TEST_SEED_BASE + seed, frames, size)
@@ -203,7 +211,7 @@ def rendered(url: str, seeds: list[int], frames: int, size: tuple[int, int], wor
         rows = [
             (name, scores(points, truth), seconds)
             for name, (points, seconds) in methods(
-                url, folder, out, names, k, poses, "camera_to_world"
+                server, folder, out, names, k, poses, "camera_to_world"
             ).items()
         ]
         print_table(rows)
@@ -211,7 +219,7 @@ def rendered(url: str, seeds: list[int], frames: int, size: tuple[int, int], wor
     return results
 
 
-def real_frames(url: str, work: Path) -> dict | None:
+def real_frames(server: list[str], work: Path) -> dict | None:
     """The issue's measure on the three real frames: seen by 000002 where its truth is valid."""
     folder = SHARED / "fixtures" / "scannet_scene0708_00"
     if not folder.is_dir():
@@ -223,7 +231,7 @@ def real_frames(url: str, work: Path) -> dict | None:
     truth_depth = cv2.imread(str(folder / "depth" / "000002.png"), cv2.IMREAD_UNCHANGED) / 1000.0
     source = poses[names.index("000002")]
     truth = world_points(truth_depth, k, source)
-    found = methods(url, folder, work / "real-out", names, k, poses, "world_to_camera")
+    found = methods(server, folder, work / "real-out", names, k, poses, "world_to_camera")
     own = np.load(work / "real-out" / "000002_depth.npy")
     found["raw, frame 000002 alone"] = (world_points(own, k, source), 0.0)
     print("real frames (ScanNet scene0708_00; points seen by 000002 where its truth is valid)")
@@ -293,6 +301,9 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="write the numbers here")
     parser.add_argument("--model", type=Path, default=BUNDLED_MODEL, help="the served model")
     parser.add_argument(
+        "--working-resolution", metavar="HxW", help="asked of every request (default: the model's)"
+    )
+    parser.add_argument(
         "--parts", default="rendered,real,memory", help="which of rendered, real, memory to run"
     )
     parser.add_argument("--memory-child", type=int, help=argparse.SUPPRESS)
@@ -303,14 +314,17 @@ def main() -> None:
     if parts - {"rendered", "real", "memory"}:
         parser.error(f"--parts: unknown {sorted(parts - {'rendered', 'real', 'memory'})}")
     print(f"CPU: {cpu_model()}; model {args.model.name}")
-    size = tuple(int(v) for v in args.size.split("x"))
     results = {}
+    if args.working_resolution:
+        results["working_resolution"] = args.working_resolution
+    size = tuple(int(v) for v in args.size.split("x"))
     with tempfile.TemporaryDirectory() as work, running_server(args.model) as (url, _):
+        server = client_options(url, args.working_resolution)
         if "rendered" in parts:
             seeds = [int(s) for s in args.seeds.split(",") if s]
-            results["rendered"] = rendered(url, seeds, args.frames, size, Path(work))
+            results["rendered"] = rendered(server, seeds, args.frames, size, Path(work))
         if "real" in parts:
-            results["real"] = real_frames(url, Path(work))
+            results["real"] = real_frames(server, Path(work))
     if "memory" in parts:
         print("memory (fusion alone, child processes)")
         results["memory"] = memory()

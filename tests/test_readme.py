@@ -57,6 +57,7 @@ def test_the_readme_quick_start_runs_as_written(tmp_path: Path) -> None:
             printed += done.stdout
     for view in ("depth.png", "view1.png"):
         assert f"wrote {view} (640x480, model scannet_robust-" in printed
+    assert printed.count("working resolution 384 wide x 288 high") == 2 + 3  # the model's default
     assert printed.count("4 frames written, 0 already done, 0 failed") == 3
     assert printed.count("depth metrics over 4 frames") == 3
     assert "1 unit = 0.0411324 m (auto: the median depth of 2153 sparse observations" in printed

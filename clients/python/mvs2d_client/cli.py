@@ -78,6 +78,7 @@ def depth_command(args: argparse.Namespace) -> int:
             args.pose_convention,
             args.axes,
             unit_scale.metres_per_unit,
+            args.working_resolution,
         )
     if args.out.suffix == ".npy":
         data.write_npy(args.out, result.depth)
@@ -85,8 +86,10 @@ def depth_command(args: argparse.Namespace) -> int:
         invalid = data.write_depth_png(args.out, result.depth * unit_scale.metres_per_unit)
         if invalid:
             print(f"{invalid} pixels had no valid depth (0 in the PNG)", file=sys.stderr)
+    height, width = result.working_resolution
     print(
-        f"wrote {args.out} ({result.depth.shape[1]}x{result.depth.shape[0]}, model {result.model_id})"
+        f"wrote {args.out} ({result.depth.shape[1]}x{result.depth.shape[0]}, model "
+        f"{result.model_id}, working resolution {width} wide x {height} high)"
     )
     print(units_line(unit_scale))
     return 0
@@ -97,6 +100,27 @@ def _unit_scale_option(text: str) -> float | str:
         return parse_unit_scale(text)
     except ValueError as err:
         raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def working_resolution_option(text: str) -> tuple[int, int]:
+    """``--working-resolution HxW`` -> (H, W) pixels; the service checks the values."""
+    height, x, width = text.lower().partition("x")
+    if not (x and height.isdigit() and width.isdigit()):
+        raise argparse.ArgumentTypeError(f"expected HxW in pixels such as 288x384, got {text!r}")
+    return int(height), int(width)
+
+
+def _request_options() -> argparse.ArgumentParser:
+    """What ``depth`` and ``scan`` ask of every request: --working-resolution."""
+    options = argparse.ArgumentParser(add_help=False)
+    options.add_argument(
+        "--working-resolution",
+        type=working_resolution_option,
+        metavar="HxW",
+        help="the size the network runs at, height x width (multiples of 32, e.g. 288x384: "
+        "finer depth, slower); default: the model's (GET /v1/model)",
+    )
+    return options
 
 
 def _connection_options(with_defaults: bool) -> argparse.ArgumentParser:
@@ -129,8 +153,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     commands = parser.add_subparsers(dest="command", required=True)
     connection = _connection_options(with_defaults=False)
+    request = _request_options()
 
-    one = commands.add_parser("depth", help="depth of one source image", parents=[connection])
+    one = commands.add_parser(
+        "depth", help="depth of one source image", parents=[connection, request]
+    )
     one.add_argument("--source", type=Path, required=True)
     one.add_argument(
         "--reference", type=Path, action="append", required=True, help="repeat per reference"
@@ -166,7 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     scan = commands.add_parser(
         "scan",
         help="every frame of a ScanNet-style folder or COLMAP text model",
-        parents=[connection],
+        parents=[connection, request],
     )
     scan.add_argument("folder")
     scan.add_argument("--out", required=True)

@@ -37,7 +37,7 @@ def scan_command(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     poses = scene.poses
-    todo, skipped, failed, metrics = [], 0, [], []
+    todo, skipped, failed, metrics, resolutions = [], 0, [], [], set()
     for index, frame in enumerate(frames):
         if scan_outputs.is_done(out, frame.name):
             skipped += 1
@@ -63,6 +63,7 @@ def scan_command(args: argparse.Namespace) -> int:
             convention,
             args.axes,
             metres_per_unit,
+            args.working_resolution,
         )
         scan_outputs.write_frame(out, frame, result, args.min_confidence, metres_per_unit)
         return frame, result
@@ -76,6 +77,7 @@ def scan_command(args: argparse.Namespace) -> int:
             frame = frames[futures[future]]
             try:
                 _, result = future.result()
+                resolutions.add(result.working_resolution)
                 if args.eval and frame.depth is not None:
                     metrics.append(
                         depth_metrics(
@@ -93,6 +95,7 @@ def scan_command(args: argparse.Namespace) -> int:
     elapsed = time.monotonic() - started
     print(
         f"{len(todo) - len(failed)} frames written, {skipped} already done, {len(failed)} failed in {elapsed:.1f} s"
+        + _resolutions_text(resolutions)
     )
     print(units_line(scene.unit_scale))
     for line in failed:
@@ -107,6 +110,14 @@ def scan_command(args: argparse.Namespace) -> int:
     if args.fuse or args.mesh:
         _fuse_scan(args, scene, out)
     return 1 if failed else 0
+
+
+def _resolutions_text(resolutions: set[tuple[int, int]]) -> str:
+    """The summary's note of the working resolutions (H, W) the frames ran at."""
+    if not resolutions:
+        return ""
+    listed = ", ".join(f"{w} wide x {h} high" for h, w in sorted(resolutions))
+    return f", working resolution {listed}"
 
 
 def _fuse_scan(args: argparse.Namespace, scene: Scene, out: Path) -> None:

@@ -4,7 +4,8 @@ import re
 from pathlib import Path
 
 import numpy as np
-from folders import make_scannet_folder
+import pytest
+from folders import SIZE, make_scannet_folder
 from PIL import Image
 
 from mvs2d_client.cli import main
@@ -69,3 +70,34 @@ def test_connection_options_go_before_or_after_the_subcommand() -> None:
         + ["--poses", "a", "b", "--pose-convention", "camera_to_world", "--out", "o.png"]
     )
     assert depth.timeout == 9.0 and [p.name for p in depth.poses] == ["a", "b"]
+
+
+def test_scan_runs_at_the_working_resolution_asked_for(server, tmp_path: Path, capsys) -> None:
+    folder = make_scannet_folder(tmp_path / "scene")
+    scan = ["--server", server.url, "scan", str(folder), "--pose-convention", "camera_to_world"]
+    assert main([*scan, "--out", str(tmp_path / "default")]) == 0
+    default = capsys.readouterr().out
+    assert main([*scan, "--out", str(tmp_path / "asked"), "--working-resolution", "64x96"]) == 0
+    asked = capsys.readouterr().out
+    assert "3 frames written" in asked and "working resolution 96 wide x 64 high" in asked
+    assert "working resolution" in default and "96 wide x 64 high" not in default
+    coarse = np.load(tmp_path / "asked" / "000000_depth.npy")
+    assert coarse.shape == SIZE and not np.array_equal(
+        coarse, np.load(tmp_path / "default" / "000000_depth.npy")
+    )
+    # a size the service refuses fails each frame with the service's reason, and says so
+    assert main([*scan, "--out", str(tmp_path / "odd"), "--working-resolution", "100x128"]) == 1
+    refused = capsys.readouterr().out
+    assert "0 frames written" in refused and "working_resolution" in refused
+
+
+@pytest.mark.parametrize("text", ["288", "288x", "x384", "288x384.5", "288x384x2", "288*384"])
+def test_a_malformed_working_resolution_is_a_usage_error(text: str, capsys) -> None:
+    from mvs2d_client.cli import build_parser
+
+    with pytest.raises(SystemExit) as exit_info:
+        build_parser().parse_args(["scan", "f", "--out", "o", "--working-resolution", text])
+    assert exit_info.value.code == 2
+    assert f"expected HxW in pixels such as 288x384, got {text!r}" in capsys.readouterr().err
+    args = build_parser().parse_args(["scan", "f", "--out", "o", "--working-resolution", "288X384"])
+    assert args.working_resolution == (288, 384)
