@@ -275,6 +275,7 @@ def test_shipped_configs_load(path: Path) -> None:
         assert (
             f"> {start}" in text
             or f"--snapshot {start}" in text
+            or f"--out {start}" in text
             or any(f"configs/{other.name}" in text for other in made_by)
         )
     elif start:
