@@ -314,10 +314,10 @@ def main() -> None:
     if parts - {"rendered", "real", "memory"}:
         parser.error(f"--parts: unknown {sorted(parts - {'rendered', 'real', 'memory'})}")
     print(f"CPU: {cpu_model()}; model {args.model.name}")
+    size = tuple(int(v) for v in args.size.split("x"))
     results = {}
     if args.working_resolution:
         results["working_resolution"] = args.working_resolution
-    size = tuple(int(v) for v in args.size.split("x"))
     with tempfile.TemporaryDirectory() as work, running_server(args.model) as (url, _):
         server = client_options(url, args.working_resolution)
         if "rendered" in parts:

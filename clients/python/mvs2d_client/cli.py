@@ -102,7 +102,7 @@ def _unit_scale_option(text: str) -> float | str:
         raise argparse.ArgumentTypeError(str(err)) from None
 
 
-def working_resolution_option(text: str) -> tuple[int, int]:
+def _working_resolution_option(text: str) -> tuple[int, int]:
     """``--working-resolution HxW`` -> (H, W) pixels; the service checks the values."""
     height, x, width = text.lower().partition("x")
     if not (x and height.isdigit() and width.isdigit()):
@@ -115,9 +115,9 @@ def _request_options() -> argparse.ArgumentParser:
     options = argparse.ArgumentParser(add_help=False)
     options.add_argument(
         "--working-resolution",
-        type=working_resolution_option,
+        type=_working_resolution_option,
         metavar="HxW",
-        help="the size the network runs at, height x width (multiples of 32, e.g. 288x384: "
+        help="the size the network runs at, height x width (multiples of 32; e.g. 480x640: "
         "finer depth, slower); default: the model's (GET /v1/model)",
     )
     return options
