@@ -21,7 +21,7 @@ import torch.nn.functional as F
 
 from model_export.checkpoint import load_checkpoint
 from model_export.data.pose_noise import perturb_references
-from model_export.data.synthetic import SyntheticDataset
+from model_export.data.synthetic import Framing, SyntheticDataset
 from model_export.inputs import network_inputs
 from model_export.metrics import METRIC_NAMES, depth_metrics, mean_metrics, median_abs_rel
 from model_export.mvs2d import MVS2D, inverse_depth_range
@@ -56,8 +56,14 @@ class Sample:
     """``room`` or ``clutter`` for rendered scenes; empty for real frames."""
 
 
-def synthetic_test_split(count: int, size: tuple[int, int], views: int = 3) -> Iterator[Sample]:
-    return rendered_samples(SyntheticDataset("test", count, views, size), "synthetic")
+def synthetic_test_split(
+    count: int, size: tuple[int, int], views: int = 3, pan_degrees: float | None = None
+) -> Iterator[Sample]:
+    """The first ``count`` test scenes, whole ``size`` frames (``pan_degrees``: the same scenes
+    and sources, references that pan; see :class:`model_export.data.synthetic.Framing`)."""
+    framing = Framing(size, pan_degrees=pan_degrees)
+    dataset = SyntheticDataset("test", count, views, size, framings=(framing,))
+    return rendered_samples(dataset, "synthetic")
 
 
 def rendered_samples(dataset: SyntheticDataset, prefix: str) -> Iterator[Sample]:
@@ -261,6 +267,13 @@ def _pose_noise(text: str) -> tuple[float, float]:
     return degrees, metres
 
 
+def _pan(text: str) -> float:
+    try:
+        return Framing((32, 32), pan_degrees=float(text)).pan_degrees
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected degrees, got {text!r}: {err}") from None
+
+
 def _method_rows(
     method: Method,
     args: argparse.Namespace,
@@ -272,20 +285,22 @@ def _method_rows(
         f", poses +{noise[0]} deg / {noise[1]} m" if noise else ""
     )
     rows = []
-    if args.synthetic:
+    pans = [None] + ([args.pan] if args.pan is not None else []) if args.synthetic else []
+    for pan in pans:
         scored = per_sample_metrics(
             method.predict,
-            synthetic_test_split(args.synthetic, size),
+            synthetic_test_split(args.synthetic, size, pan_degrees=pan),
             size,
             method.depth_range,
             noise,
         )
-        groups = {f"synthetic test ({args.synthetic})": scored}
+        split = "synthetic test" + (f", references panned {pan:g} deg" if pan is not None else "")
+        groups = {f"{split} ({args.synthetic})": scored}
         if args.by_kind:
             for kind in SCENE_KINDS:
                 of_kind = [(s, m) for s, m in scored if s.kind == kind]
                 if of_kind:
-                    groups[f"synthetic test, {kind} scenes ({len(of_kind)})"] = of_kind
+                    groups[f"{split}, {kind} scenes ({len(of_kind)})"] = of_kind
         for label, group in groups.items():
             rows.append((method.name, label + suffix, row_metrics([m for _, m in group])))
     for folder in args.scannet:
@@ -364,6 +379,13 @@ def main(argv: list[str] | None = None) -> int:
         type=_pose_noise,
         metavar="DEG,METRES",
         help="also rows with every reference turned by DEG degrees and moved by METRES",
+    )
+    parser.add_argument(
+        "--pan",
+        type=_pan,
+        metavar="DEG",
+        help="also synthetic rows with the same scenes' references panned by up to DEG degrees "
+        "(they look the source's way, turned, instead of at what it looks at; 0-15)",
     )
     parser.add_argument(
         "--by-kind",

@@ -88,3 +88,21 @@ def test_eval_resolutions_pose_noise_and_kinds(tmp_path: Path) -> None:
     assert len(kinds) == 2 and sum(counts) == 3
     with pytest.raises(SystemExit):
         eval_main(["--plane-sweep", "--synthetic", "1", "--pose-noise", "1"])
+
+
+def test_eval_pan_adds_rows_on_the_same_scenes_with_panning_references(
+    tmp_path: Path, capsys
+) -> None:
+    out = tmp_path / "results.json"
+    args = ["--plane-sweep", "--synthetic", "2", "--size", "48", "64", "--by-kind"]
+    assert eval_main([*args, "--pan", "12", "--json", str(out)]) == 0
+    rows = {r["data"]: r["abs_rel"] for r in json.loads(out.read_text())}
+    panned = "synthetic test, references panned 12 deg (2) at 48x64"
+    assert {"synthetic test (2) at 48x64", panned} <= set(rows)
+    assert rows[panned] != rows["synthetic test (2) at 48x64"]
+    assert any(d.startswith("synthetic test, references panned 12 deg, ") for d in rows)
+    for bad in ("16", "-1", "wide"):
+        with pytest.raises(SystemExit) as stopped:
+            eval_main([*args, "--pan", bad])
+        assert stopped.value.code == 2
+        assert f"--pan: expected degrees, got {bad!r}" in capsys.readouterr().err

@@ -210,3 +210,61 @@ def test_a_focal_range_sets_the_lens_and_nothing_else() -> None:
     assert all(0.5 <= wide_f <= 0.6 and 0.81 <= default_f <= 0.99 for wide_f, default_f in focals)
     with pytest.raises(ValueError, match="must be 0 < low <= high"):
         Framing.parse("64x96_f0.9-0.5")
+
+
+def _optical_axes(world_to_camera: torch.Tensor) -> np.ndarray:
+    """[V, 3] unit viewing directions in the world (OpenCV: the camera's +z)."""
+    return world_to_camera[:, 2, :3].numpy()
+
+
+def test_a_pan_turns_the_references_and_keeps_the_source() -> None:
+    """With ``_pan5`` the references look the source's way turned by at most 5 degrees (by
+    default they converge on the point the source looks at: further); the scene, the source
+    camera and its render are those of the default framing."""
+    panned = Framing.parse("48x64@96x128_f0.7-0.9_pan5")
+    assert (panned.full_size, panned.focal_range, panned.pan_degrees) == ((96, 128), (0.7, 0.9), 5)
+    assert str(panned) == "48x64@96x128_f0.7-0.9_pan5"
+    largest_turn = {"default": 0.0, "pan": 0.0}
+    for seed in range(6):
+        pan = render_sample(seed, size=SIZE, with_camera_effects=False, pan_degrees=5)
+        default = render_sample(seed, size=SIZE, with_camera_effects=False)
+        assert torch.equal(pan["world_to_camera"][0], default["world_to_camera"][0])
+        assert torch.equal(pan["images"][0], default["images"][0])
+        assert torch.equal(pan["depths"][0], default["depths"][0])
+        for name, sample in (("pan", pan), ("default", default)):
+            axes = _optical_axes(sample["world_to_camera"])
+            turns = np.degrees(np.arccos(np.clip(axes[1:] @ axes[0], -1, 1)))
+            largest_turn[name] = max(largest_turn[name], float(turns.max()))
+    assert 2 < largest_turn["pan"] <= 5 + 1e-6 < largest_turn["default"], largest_turn
+
+
+def _seen_by_every_reference(sample: dict[str, torch.Tensor]) -> float:
+    """Fraction of the source's pixels with depth that land inside every reference's image."""
+    depth = sample["depths"][0].double()
+    height, width = depth.shape
+    ys, xs = torch.meshgrid(torch.arange(height), torch.arange(width), indexing="ij")
+    pixels = torch.stack([xs, ys, torch.ones_like(xs)]).reshape(3, -1).double()
+    k = sample["intrinsics"][0].double()
+    points = torch.linalg.inv(k) @ pixels * depth.reshape(1, -1)
+    seen = depth.reshape(-1) > 0
+    for relative in torch.from_numpy(ref_from_source(sample["world_to_camera"].numpy())):
+        camera = relative[:3, :3] @ points + relative[:3, 3:]
+        u, v, z = k @ camera
+        seen &= (z > 0) & (u / z >= -0.5) & (u / z <= width - 0.5) & (v / z >= -0.5)
+        seen &= v / z <= height - 0.5
+    return float(seen.sum() / (depth > 0).sum())
+
+
+def test_panned_references_see_less_of_the_source() -> None:
+    seeds = range(12)
+    default = np.mean([_seen_by_every_reference(render_sample(s, size=SIZE)) for s in seeds])
+    panned = np.mean(
+        [_seen_by_every_reference(render_sample(s, size=SIZE, pan_degrees=15)) for s in seeds]
+    )
+    assert panned < default - 0.1, (panned, default)
+
+
+@pytest.mark.parametrize("text", ["48x64_pan16", "48x64_pan-1", "48x64_panx"])
+def test_a_pan_outside_what_the_cameras_allow_is_refused(text: str) -> None:
+    with pytest.raises(ValueError, match="pan|framing"):
+        Framing.parse(text)

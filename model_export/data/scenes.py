@@ -18,6 +18,8 @@ from model_export.data.render import Scene, cast_rays
 from model_export.data.textures import photo_bank, procedural_texture
 
 MAX_RELATIVE_ROTATION_DEG = 15.0
+REFERENCE_JITTER_DEG = 5.0
+"""How far (degrees) a reference's optical axis strays from the point the source looks at."""
 MAX_PLACEMENT_ATTEMPTS = 2000
 
 
@@ -239,6 +241,7 @@ def camera_group(
     full_size: tuple[int, int] | None = None,
     origin: tuple[int, int] = (0, 0),
     focal_range: tuple[float, float] | None = None,
+    pan_degrees: float | None = None,
 ) -> CameraGroup:
     """A source camera and ``views - 1`` references in handheld-capture geometry.
 
@@ -246,7 +249,10 @@ def camera_group(
     ``size`` window whose top-left pixel is ``origin`` (y, x) of the full image (K's principal
     point shifted by ``origin``): full-resolution pixel scale at the window's cost.
     ``focal_range`` (low, high): the focal length is uniform in that range x the full width
-    (None: 0.9 x U(0.9, 1.1) x the width). The draws from ``rng`` are the same either way.
+    (None: 0.9 x U(0.9, 1.1) x the width). References look at the point the source looks at,
+    turned by up to :data:`REFERENCE_JITTER_DEG`; with ``pan_degrees`` they look the source's
+    way instead, turned by up to that many degrees, as a handheld camera that pans while it
+    moves: less of the source is in their view. The draws from ``rng`` are the same either way.
     """
     full_height, full_width = full_size or size
     focal = (
@@ -292,10 +298,17 @@ def camera_group(
         low, high = BASELINE_RANGE_M
         baseline = rng.uniform(low, max(low, high * 0.99 ** (attempts // 10)))
         ref_position = position + direction / np.linalg.norm(direction) * baseline
-        jitter = _axis_angle(rng.normal(size=3), np.deg2rad(rng.uniform(0, 5)))
-        candidate = look_at(
-            ref_position, jitter @ (target - ref_position), np.deg2rad(rng.uniform(-3, 3))
-        )
+        axis = rng.normal(size=3)
+        if pan_degrees is None:  # converging on the point the source looks at
+            gaze = _axis_angle(axis, np.deg2rad(rng.uniform(0, REFERENCE_JITTER_DEG))) @ (
+                target - ref_position
+            )
+        else:  # the source's direction, turned about an axis across it
+            gaze = (
+                _axis_angle(np.cross(forward, axis), np.deg2rad(rng.uniform(0, pan_degrees)))
+                @ forward
+            )
+        candidate = look_at(ref_position, gaze, np.deg2rad(rng.uniform(-3, 3)))
         relative = candidate[:3, :3] @ source[:3, :3].T
         angle = np.degrees(np.arccos(np.clip((np.trace(relative) - 1) / 2, -1, 1)))
         if angle <= MAX_RELATIVE_ROTATION_DEG and is_free(ref_position, layout):

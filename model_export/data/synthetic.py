@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from model_export.data.render import Scene, render_view
 from model_export.data.scenes import (
+    MAX_RELATIVE_ROTATION_DEG,
     CameraGroup,
     PlacementError,
     camera_group,
@@ -36,11 +37,15 @@ class Framing:
     ``full_size`` cameras (the full-resolution pixel scale at the window's cost), taken with
     focal lengths drawn uniformly in ``focal_range`` x the camera's width (None: the default
     lens, 0.81-0.99 x the width, about 54-63 degrees across). Aspect ratios are those of
-    ``size`` and ``full_size``."""
+    ``size`` and ``full_size``. ``pan_degrees``: the references look the source's way turned
+    by up to this many degrees (a camera that pans while it moves: less of the source is in
+    their view) instead of at the point the source looks at
+    (:func:`model_export.data.scenes.camera_group`)."""
 
     size: tuple[int, int]
     full_size: tuple[int, int] | None = None
     focal_range: tuple[float, float] | None = None
+    pan_degrees: float | None = None
 
     def __post_init__(self) -> None:
         full = self.full_size
@@ -48,27 +53,38 @@ class Framing:
             raise ValueError(f"a {self.size} window does not fit a {full} frame")
         if self.focal_range is not None and not 0 < self.focal_range[0] <= self.focal_range[1]:
             raise ValueError(f"focal range {self.focal_range} must be 0 < low <= high")
+        if self.pan_degrees is not None and not 0 <= self.pan_degrees <= MAX_RELATIVE_ROTATION_DEG:
+            raise ValueError(
+                f"pan {self.pan_degrees:g} degrees must be in [0, {MAX_RELATIVE_ROTATION_DEG:g}]"
+            )
 
     @classmethod
     def parse(cls, text: str) -> "Framing":
         """``"192x256"`` (whole frames), ``"192x256@480x640"`` (windows of larger frames), either
-        with ``_fLOW-HIGH`` (focal lengths in widths: ``"192x256@432x768_f0.6-1.2"``)."""
-        framing, _, focal = text.strip().partition("_f")
+        with ``_fLOW-HIGH`` (focal lengths in widths: ``"192x256@432x768_f0.6-1.2"``), then
+        ``_panDEG`` or nothing (``"192x256@480x640_pan15"``)."""
+        rest, _, pan = text.strip().partition("_pan")
+        framing, _, focal = rest.partition("_f")
         window, _, full = framing.partition("@")
         try:
             low, high = (float(v) for v in focal.split("-")) if focal else (None, None)
-            return cls(_size(window), _size(full) if full else None, (low, high) if focal else None)
+            return cls(
+                _size(window),
+                _size(full) if full else None,
+                (low, high) if focal else None,
+                float(pan) if pan else None,
+            )
         except ValueError as err:
             raise ValueError(
-                f"framing {text!r}: expected HxW or HxW@HxW, then _fLOW-HIGH or nothing ({err})"
+                f"framing {text!r}: expected HxW or HxW@HxW, then _fLOW-HIGH or nothing, then "
+                f"_panDEG or nothing ({err})"
             ) from None
 
     def __str__(self) -> str:
         text = f"{self.size[0]}x{self.size[1]}"
         text += f"@{self.full_size[0]}x{self.full_size[1]}" if self.full_size else ""
-        return text + (
-            f"_f{self.focal_range[0]:g}-{self.focal_range[1]:g}" if self.focal_range else ""
-        )
+        text += f"_f{self.focal_range[0]:g}-{self.focal_range[1]:g}" if self.focal_range else ""
+        return text + (f"_pan{self.pan_degrees:g}" if self.pan_degrees is not None else "")
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -128,12 +144,15 @@ def _draw(
     full_size: tuple[int, int] | None = None,
     origin: tuple[int, int] = (0, 0),
     focal_range: tuple[float, float] | None = None,
+    pan_degrees: float | None = None,
 ) -> tuple[Scene, CameraGroup, int]:
     kind = int(rng.integers(2))
     while True:  # deterministic: a scene with no room for the cameras is redrawn from the same rng
         scene, layout = (room_scene if kind == 0 else clutter_scene)(rng, generator)
         try:
-            cameras = camera_group(rng, scene, layout, views, size, full_size, origin, focal_range)
+            cameras = camera_group(
+                rng, scene, layout, views, size, full_size, origin, focal_range, pan_degrees
+            )
             return scene, cameras, kind
         except PlacementError:
             continue
@@ -147,11 +166,12 @@ def render_sample(
     with_camera_effects: bool = True,
     full_size: tuple[int, int] | None = None,
     focal_range: tuple[float, float] | None = None,
+    pan_degrees: float | None = None,
 ) -> dict[str, torch.Tensor]:
     """One posed multi-view sample (``with_camera_effects=False``: the bare, photo-consistent
     renders; ``full_size``: each view is the ``size`` window at :func:`window_origin` of a
     ``full_size`` camera, the same scene and cameras as the whole ``full_size`` sample;
-    ``focal_range``: see :class:`Framing`).
+    ``focal_range``, ``pan_degrees``: see :class:`Framing`).
 
     Returns:
         ``images`` [V, 3, H, W] in [0, 1] (source first), ``depths`` [V, H, W] z-depth in metres
@@ -160,9 +180,11 @@ def render_sample(
     """
     rng = np.random.default_rng(seed)
     generator = torch.Generator().manual_seed(seed)
-    framing = Framing(size, full_size, focal_range)
+    framing = Framing(size, full_size, focal_range, pan_degrees)
     origin = window_origin(seed, framing)
-    scene, cameras, kind = _draw(rng, generator, views, size, full_size, origin, focal_range)
+    scene, cameras, kind = _draw(
+        rng, generator, views, size, full_size, origin, focal_range, pan_degrees
+    )
     scene = scene.to(device)
     images, depths = [], []
     for k, extrinsics in zip(cameras.intrinsics, cameras.world_to_camera, strict=True):
@@ -187,7 +209,12 @@ not: changing them must not send a scene pool to be rendered again)."""
 def render_framed(seed: int, views: int, framing: Framing) -> dict[str, torch.Tensor]:
     """:func:`render_sample` of ``seed`` as ``framing`` says."""
     return render_sample(
-        seed, views, framing.size, full_size=framing.full_size, focal_range=framing.focal_range
+        seed,
+        views,
+        framing.size,
+        full_size=framing.full_size,
+        focal_range=framing.focal_range,
+        pan_degrees=framing.pan_degrees,
     )
 
 
