@@ -252,7 +252,9 @@ def camera_group(
     (None: 0.9 x U(0.9, 1.1) x the width). References look at the point the source looks at,
     turned by up to :data:`REFERENCE_JITTER_DEG`; with ``pan_degrees`` they look the source's
     way instead, turned by up to that many degrees, as a handheld camera that pans while it
-    moves: less of the source is in their view. The draws from ``rng`` are the same either way.
+    moves: less of the source is in their view. The draws from ``rng`` are the same with or
+    without ``focal_range``; with ``pan_degrees`` the scene and the source are those without it
+    (the references' rejected attempts, and so the later draws, can differ).
     """
     full_height, full_width = full_size or size
     focal = (

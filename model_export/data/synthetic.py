@@ -230,9 +230,10 @@ def renderer_fingerprint() -> str:
 
 class SampleCache:
     """Rendered samples kept on disk, exact float32 copies:
-    ``folder/<views>v_<H>x<W>[_of_<full H>x<full W>]_<renderer_fingerprint()>/<seed>.pt``.
+    ``folder/<views>v_<framing>_<renderer_fingerprint()>/<seed>.pt``, the framing as
+    ``str(Framing)`` writes it with ``@`` as ``_of_`` (``3v_192x256_of_480x640_pan15_...``).
 
-    A sample is a pure function of (seed, views, size) for one renderer, so a cached file stands
+    A sample is a pure function of (seed, views, framing) for one renderer, so a cached file stands
     for its render. Files are written atomically (a crash mid-write leaves no partial file).
     """
 
