@@ -8,7 +8,8 @@ a long sequence.
 Each rendered sequence (``model_export.data.sequences``: a camera panning along a room) is
 scanned by ``mvs2d-client scan`` against a live server on the bundled model (at its default
 working resolution, or ``--working-resolution``), then:
-- raw: every pixel of every frame back-projected;
+- raw: every pixel of every frame back-projected, and the pixels whose confidence passes each of
+  :data:`RAW_CONFIDENCES` (the model's own filter, to set fusion against at equal completeness);
 - fusion: ``mvs2d-client scan --fuse`` with its defaults and a few other thresholds;
 - TSDF: the mesh's vertices (``--mesh`` defaults) from the fusion-filtered depth.
 Clouds are thinned to one point per 1 cm voxel, as is the ground truth (every frame's true depth
@@ -59,7 +60,10 @@ SETTINGS = (  # (k neighbours that must agree, relative depth error, pixel error
     (1, 0.10, 4, 0.0),
     (1, 0.10, 4, 0.3),
     (2, 0.05, 2, 0.0),
+    (1, 0.30, 8, 0.0),
 )
+RAW_CONFIDENCES = (0.05, 0.1, 0.2, 0.3)
+"""Confidence thresholds of the filtered raw rows."""
 VARIANTS = {
     f"fusion k={k} {100 * depth:g}% {pixels}px c>={confidence:g}": [
         *("--fuse-agree", str(k), "--fuse-depth-error", str(depth)),
@@ -97,6 +101,13 @@ def world_points(depth: np.ndarray, k: np.ndarray, world_to_camera: np.ndarray) 
     """Back-projection [M, 3] of the pixels with depth > 0 (world frame)."""
     v, u = np.nonzero(np.nan_to_num(depth) > 0)
     return to_world(world_to_camera, back_project(k, u, v, depth[v, u]))
+
+
+def cloud(depths: list[np.ndarray], k: np.ndarray, world_to_camera: list[np.ndarray]) -> np.ndarray:
+    """Every frame's :func:`world_points`, one cloud [M, 3]."""
+    return np.concatenate(
+        [world_points(d, k, pose) for d, pose in zip(depths, world_to_camera, strict=True)]
+    )
 
 
 def read_ply_points(path: Path) -> np.ndarray:
@@ -165,10 +176,13 @@ def methods(
         for name, pose in zip(frames, poses, strict=True)
         if (out / f"{name}_depth.npy").is_file()
     ]
-    raw = np.concatenate(
-        [world_points(np.load(out / f"{name}_depth.npy"), k, pose) for name, pose in done]
-    )
-    found = {"raw back-projection": (raw, time.perf_counter() - started)}
+    poses_done = [pose for _, pose in done]
+    depths = [np.load(out / f"{name}_depth.npy") for name, _ in done]
+    confidences = [np.load(out / f"{name}_confidence.npy") for name, _ in done]
+    found = {"raw back-projection": (cloud(depths, k, poses_done), time.perf_counter() - started)}
+    for threshold in RAW_CONFIDENCES:
+        kept = [np.where(c >= threshold, d, 0) for d, c in zip(depths, confidences, strict=True)]
+        found[f"raw, confidence >= {threshold:g}"] = (cloud(kept, k, poses_done), 0.0)
     for name, options in VARIANTS.items():
         _, seconds = run_client([*scan, "--fuse", *options])
         found[name] = (read_ply_points(out / "fused.ply"), seconds)
@@ -202,9 +216,7 @@ def rendered(
         folder, out = work / f"seq{seed}", work / f"seq{seed}-out"
         write_folder(folder, sequence)
         k, poses = sequence["intrinsics"], sequence["world_to_camera"]
-        truth = np.concatenate(
-            [world_points(d, k, p) for d, p in zip(sequence["depths"], poses, strict=True)]
-        )
+        truth = cloud(list(sequence["depths"]), k, list(poses))
         names = [f"{i:06d}" for i in range(frames)]
         median = np.median(sequence["depths"][sequence["depths"] > 0])
         print(f"sequence {seed}: {frames} frames {size[1]}x{size[0]}, median depth {median:.2f} m")

@@ -377,16 +377,26 @@ def _record_working_resolution(
     model: Path, candidates: list[tuple[int, int]], scenes: int, frames: list[Path]
 ) -> None:
     """Choose ``model``'s default working resolution by measurement and record it in it."""
-    from model_export.working_resolution import record_working_resolution
+    from model_export.working_resolution import (
+        MAX_LATENCY_S,
+        near_limit,
+        record_working_resolution,
+    )
 
     record = record_working_resolution(model, candidates, scenes, frames)
     for name, measured in record["candidates"].items():
         print(
             f"{model}: {name} AbsRel {measured['absrel']:.4f}, {measured['seconds']:.3f} s "
-            f"({record['path']}, 640x480 with 2 references)"
+            f"(median {measured['median_seconds']:.3f} s; {record['path']}, 640x480 with 2 "
+            "references)"
         )
     height, width = record["chosen"]
     print(f"{model}: default working resolution {height}x{width} ({record['rule']})")
+    for name in near_limit(record["candidates"], MAX_LATENCY_S):
+        print(
+            f"{model}: warning: {name} took {record['candidates'][name]['seconds']:.3f} s, near "
+            f"the {MAX_LATENCY_S} s limit: another run on this machine may choose otherwise"
+        )
 
 
 def _record_validation(reference: Path, candidate: Path, scenes: int, frames: list[Path]) -> None:

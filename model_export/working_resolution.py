@@ -2,10 +2,12 @@
 
 ``mvs2d-export --working-resolutions 192x256,288x384,...`` measures each candidate on the path
 the service's ``auto`` takes for this model here: AbsRel on rendered validation scenes (and real
-frames when given) rendered at that size, and the median latency of a 640x480 request with 2
-references through ``service.engine.DepthEngine`` (resizing, grids, inference, resizing back).
-The default is the candidate with the best mean AbsRel among those within
-:data:`MAX_LATENCY_S`; when none is, the fastest. The service sizes requests that name no
+frames when given) rendered at that size, and the latency of a 640x480 request with 2
+references through ``service.engine.DepthEngine`` (resizing, grids, inference, resizing back):
+the fastest of :data:`LATENCY_REPEATS` calls, the request's own cost on this CPU, which other
+load on a shared machine only adds to (the median is recorded beside it). The default is the
+candidate with the best mean AbsRel among those within :data:`MAX_LATENCY_S`; when none is, the
+fastest. The service sizes requests that name no
 ``working_resolution`` by its pixel count (``ModelMetadata.default_resolution``).
 """
 
@@ -26,7 +28,13 @@ from service.engine import DepthEngine, DepthQuery, EngineOptions
 MAX_LATENCY_S = 0.25
 """Latency budget of the default: a 640x480 request with 2 references, on this machine."""
 LATENCY_REFERENCES = 2
-LATENCY_REPEATS = 5
+LATENCY_REPEATS = 9
+"""Timed calls per candidate; the fastest is the candidate's latency, the median is recorded
+beside it."""
+NEAR_LIMIT = 0.1
+"""A latency within this share of :data:`MAX_LATENCY_S` is near the limit: on a shared machine
+another run may land on the other side (one model's 288x384 took 0.210 s in one export and
+0.2501 s in the next, a minute apart), and the export says so."""
 
 
 def latency_request(references: int) -> DepthQuery:
@@ -37,15 +45,16 @@ def latency_request(references: int) -> DepthQuery:
     return DepthQuery(images[0], images[1:], k[0, 0], poses, "world_to_camera")
 
 
-def median_seconds(engine: DepthEngine, query: DepthQuery, repeats: int) -> float:
-    """Median seconds of ``engine.estimate(query)`` after one warm-up call."""
+def request_seconds(engine: DepthEngine, query: DepthQuery, repeats: int) -> dict[str, float]:
+    """Seconds of ``engine.estimate(query)`` over ``repeats`` calls after one warm-up call:
+    {"seconds": the fastest, "median_seconds": the median}."""
     engine.estimate(query)
     times = []
     for _ in range(repeats):
         started = time.perf_counter()
         engine.estimate(query)
         times.append(time.perf_counter() - started)
-    return statistics.median(times)
+    return {"seconds": round(min(times), 4), "median_seconds": round(statistics.median(times), 4)}
 
 
 def choose_working_resolution(
@@ -57,7 +66,7 @@ def choose_working_resolution(
         scenes: rendered validation scenes per candidate; frames: ScanNet-style folders.
     Returns:
         {"chosen": [H, W], "rule", "path", "candidates": {"HxW": {"absrel", "seconds",
-        "data"}}, "cpu", "date"}
+        "median_seconds", "data"}}, "cpu", "date"}
     """
     metadata = read_metadata(model)
     depth_range = (metadata.min_depth, metadata.max_depth)
@@ -72,10 +81,10 @@ def choose_working_resolution(
             name: round(evaluate(predict, samples(), size, depth_range)["abs_rel"], 5)
             for name, samples in data.items()
         }
-        seconds = median_seconds(engine, replace(query, working_resolution=size), LATENCY_REPEATS)
+        seconds = request_seconds(engine, replace(query, working_resolution=size), LATENCY_REPEATS)
         measured[f"{size[0]}x{size[1]}"] = {
             "absrel": round(statistics.mean(per_data.values()), 5),
-            "seconds": round(seconds, 4),
+            **seconds,
             "data": per_data,
         }
     chosen, rule = pick_default(measured, MAX_LATENCY_S)
@@ -94,10 +103,23 @@ def pick_default(measured: dict[str, dict], max_seconds: float) -> tuple[str, st
     (else the fastest), and the rule that picked it."""
     within = {name: m for name, m in measured.items() if m["seconds"] <= max_seconds}
     if within:
-        rule = f"best mean AbsRel with a 640x480, 2-reference request <= {max_seconds} s"
+        rule = (
+            f"best mean AbsRel with a 640x480, 2-reference request <= {max_seconds} s "
+            f"(the fastest of {LATENCY_REPEATS} calls)"
+        )
         return min(within, key=lambda name: within[name]["absrel"]), rule
     rule = f"none within {max_seconds} s for a 640x480, 2-reference request: the fastest"
     return min(measured, key=lambda name: measured[name]["seconds"]), rule
+
+
+def near_limit(measured: dict[str, dict], max_seconds: float) -> list[str]:
+    """The candidates whose ``seconds`` lie within :data:`NEAR_LIMIT` of ``max_seconds``, either
+    side: those that a noisier or quieter run may put on the other side of the budget."""
+    return [
+        name
+        for name, m in measured.items()
+        if abs(m["seconds"] - max_seconds) <= NEAR_LIMIT * max_seconds
+    ]
 
 
 def record_working_resolution(

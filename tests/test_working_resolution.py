@@ -10,6 +10,7 @@ import pytest
 
 from model_export.working_resolution import (
     latency_request,
+    near_limit,
     parse_sizes,
     pick_default,
     record_working_resolution,
@@ -31,6 +32,17 @@ def test_the_best_absrel_within_the_budget_wins_else_the_fastest() -> None:
     assert chosen == "192x256" and "the fastest" in rule
 
 
+def test_latencies_near_the_budget_are_named_on_either_side() -> None:
+    measured = {
+        "192x256": {"seconds": 0.10},
+        "288x384": {"seconds": 0.24},
+        "384x512": {"seconds": 0.27},
+        "480x640": {"seconds": 0.30},
+    }
+    assert near_limit(measured, 0.25) == ["288x384", "384x512"]
+    assert near_limit(measured, 0.5) == []
+
+
 def test_sizes_parse_or_say_which_is_wrong() -> None:
     assert parse_sizes("192x256, 480x640") == [(192, 256), (480, 640)]
     with pytest.raises(ValueError, match="'192by256' is not HxW"):
@@ -48,7 +60,8 @@ def test_the_recorded_default_is_what_a_request_runs_at(exported_models, tmp_pat
     record = record_working_resolution(model, candidates, 1, [])
     assert set(record["candidates"]) == {"96x128", "128x160"}
     for measured in record["candidates"].values():
-        assert measured["absrel"] > 0 and measured["seconds"] > 0 and len(measured["data"]) == 1
+        assert measured["absrel"] > 0 and len(measured["data"]) == 1
+        assert 0 < measured["seconds"] <= measured["median_seconds"]  # the fastest call rules
     assert tuple(record["chosen"]) in candidates and record["path"] == str(before.choice.path)
     engine = DepthEngine(model, EngineOptions(warmup=False))
     assert engine.metadata.working_resolution == record
