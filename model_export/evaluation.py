@@ -377,8 +377,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--pose-noise",
         type=_pose_noise,
+        action="append",
+        default=[],
         metavar="DEG,METRES",
-        help="also rows with every reference turned by DEG degrees and moved by METRES",
+        help="also rows with every reference turned by DEG degrees and moved by METRES "
+        "(repeatable: one set of rows per level, e.g. 1,0 and 0,0.02 to take rotation and "
+        "translation apart)",
     )
     parser.add_argument(
         "--pan",
@@ -430,7 +434,7 @@ def main(argv: list[str] | None = None) -> int:
         )
     if not args.synthetic and not args.scannet:
         parser.error("no data: give --synthetic N and/or --scannet FOLDER")
-    noises = [None] + ([args.pose_noise] if args.pose_noise else [])
+    noises = [None, *dict.fromkeys(args.pose_noise)]
     rows = []
     for method in methods:
         for size in args.resolutions or [tuple(args.size) if args.size else method.size]:

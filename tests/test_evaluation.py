@@ -75,14 +75,18 @@ def test_eval_resolutions_pose_noise_and_kinds(tmp_path: Path) -> None:
     out = tmp_path / "results.json"
     args = ["--checkpoint", f"net={tmp_path / 'm.safetensors'}", "--synthetic", "3", "--by-kind"]
     args += ["--resolutions", "64x96,96x128", "--pose-noise", "1,0.02", "--json", str(out)]
+    args += ["--pose-noise", "1,0", "--pose-noise", "1,0.02"]  # a repeat adds no rows
     assert eval_main(args) == 0
-    rows = {r["data"]: r for r in json.loads(out.read_text())}
-    clean, noisy = (
+    results = json.loads(out.read_text())
+    rows = {r["data"]: r for r in results}
+    assert len(rows) == len(results)
+    clean, noisy, turned = (
         "synthetic test (3) at 64x96",
         "synthetic test (3) at 64x96, poses +1.0 deg / 0.02 m",
+        "synthetic test (3) at 64x96, poses +1.0 deg / 0.0 m",
     )
-    assert {clean, noisy, "synthetic test (3) at 96x128"} <= set(rows)
-    assert rows[clean]["abs_rel"] != rows[noisy]["abs_rel"]
+    assert {clean, noisy, turned, "synthetic test (3) at 96x128"} <= set(rows)
+    assert len({rows[clean]["abs_rel"], rows[noisy]["abs_rel"], rows[turned]["abs_rel"]}) == 3
     kinds = [d for d in rows if d.startswith("synthetic test, ") and d.endswith("at 64x96")]
     counts = [int(d.split("(")[1].split(")")[0]) for d in kinds]
     assert len(kinds) == 2 and sum(counts) == 3
