@@ -264,6 +264,8 @@ def _pose_noise(text: str) -> tuple[float, float]:
         raise argparse.ArgumentTypeError(f"expected DEG,METRES, got {text!r}") from None
     if degrees < 0 or metres < 0:
         raise argparse.ArgumentTypeError(f"pose noise must be >= 0, got {text!r}")
+    if degrees == metres == 0:
+        raise argparse.ArgumentTypeError("pose noise 0,0 is the clean row, which is always there")
     return degrees, metres
 
 

@@ -90,8 +90,9 @@ def test_eval_resolutions_pose_noise_and_kinds(tmp_path: Path) -> None:
     kinds = [d for d in rows if d.startswith("synthetic test, ") and d.endswith("at 64x96")]
     counts = [int(d.split("(")[1].split(")")[0]) for d in kinds]
     assert len(kinds) == 2 and sum(counts) == 3
-    with pytest.raises(SystemExit):
-        eval_main(["--plane-sweep", "--synthetic", "1", "--pose-noise", "1"])
+    for refused in ("1", "0,0"):
+        with pytest.raises(SystemExit):
+            eval_main(["--plane-sweep", "--synthetic", "1", "--pose-noise", refused])
 
 
 def test_eval_pan_adds_rows_on_the_same_scenes_with_panning_references(
