@@ -33,8 +33,8 @@ LATENCY_REPEATS = 9
 beside it."""
 NEAR_LIMIT = 0.1
 """A latency within this share of :data:`MAX_LATENCY_S` is near the limit: on a shared machine
-another run may land on the other side (one model's 288x384 took 0.210 s in one export and
-0.2501 s in the next, a minute apart), and the export says so."""
+another run may land on the other side (one model's 288x384 took 0.2501 s in an export a minute
+after a training run ended and 0.210 s in the next), and the export says so."""
 
 
 def latency_request(references: int) -> DepthQuery:
