@@ -110,11 +110,18 @@ RELEASE_VARIANTS: dict[str, MVS2DConfig] = {
 """The variants of the original release, whose checkpoints ``model_export.official`` reads."""
 
 VARIANTS: dict[str, MVS2DConfig] = RELEASE_VARIANTS | {
-    "scannet_robust_band": replace(_ROBUST, variant="scannet_robust_band", band_layers=("layer2",))
+    "scannet_robust_band": replace(_ROBUST, variant="scannet_robust_band", band_layers=("layer2",)),
+    "scannet_robust_half_band": replace(
+        _ROBUST,
+        variant="scannet_robust_half_band",
+        band_layers=("layer2",),
+        band_offsets=(-0.5, 0.0, 0.5),
+    ),
 }
 """Every variant: the release's, and ``scannet_robust_band``, ``scannet_robust`` with a band of
 +-1 cell at layer2 for references whose poses are off (docs/training.md, "A band across the
-epipolar line")."""
+epipolar line"), and ``scannet_robust_half_band``, the same with a band of +-0.5 cell
+(docs/training.md, "A narrower band, trained")."""
 
 
 def get_config(variant: str, **overrides: object) -> MVS2DConfig:

@@ -95,13 +95,20 @@ def test_a_band_joins_its_samples_as_one_softmax_over_all_of_them() -> None:
     assert join_band(logits, 1) is logits
 
 
-def test_the_band_variant_samples_three_times_at_layer2_only() -> None:
-    model = MVS2D(VARIANTS["scannet_robust_band"])
+@pytest.mark.parametrize(
+    ("variant", "offsets"),
+    [("scannet_robust_band", (-1.0, 0.0, 1.0)), ("scannet_robust_half_band", (-0.5, 0.0, 0.5))],
+)
+def test_the_band_variants_sample_three_times_at_layer2_only(
+    variant: str, offsets: tuple[float, ...]
+) -> None:
+    model = MVS2D(VARIANTS[variant])
     assert {stage: m.band for stage, m in model.attention.items()} == {
         "layer2": 3,
         "layer3": 1,
         "layer4": 1,
     }
+    assert [model.config.sampling_offsets(s) for s in model.attention] == [offsets, (0.0,), (0.0,)]
     assert set(model.state_dict()) == set(MVS2D(VARIANTS["scannet_robust"]).state_dict())
     with pytest.raises(ValueError, match="band_layers must be among attention_layers"):
         replace(VARIANTS["scannet"], band_layers=("layer3",))
