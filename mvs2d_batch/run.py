@@ -115,14 +115,13 @@ class DepthActor:
             job = read.result()
         except (ValueError, OSError) as err:  # InputError is a ValueError
             return str(err), "", 0.0
-        warnings = "; ".join(job.warnings)
         started = time.perf_counter()
         try:
             maps = self.engine.estimate(job.query)
         except ValueError as err:
-            return str(err), warnings, time.perf_counter() - started
+            return str(err), "; ".join(job.warnings), time.perf_counter() - started
         write = self.writer.submit(write_frame, job, maps, self.min_confidence)
-        return write, warnings, time.perf_counter() - started
+        return write, "; ".join(job.warnings + maps.warnings), time.perf_counter() - started
 
 
 def _written(write: str | Future) -> str:

@@ -44,6 +44,7 @@ from mvs2d_contract.onnx_io import (
     load_model,
     map_outputs,
     sampling_feed,
+    sampling_names,
 )
 from mvs2d_contract.poses import Axes, PoseConvention
 from mvs2d_contract.runtime import (
@@ -67,6 +68,7 @@ from service.reference_cache import (
     encoded_digest,
     image_digest,
 )
+from service.reference_checks import reference_views, reference_warnings
 
 GRAPH_OPTIMIZATION = {
     "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
@@ -144,6 +146,8 @@ class PreparedInput:
     depth_scale: float
     """Caller units per model depth unit."""
     timings: dict[str, float] = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
+    """References that cannot help (``service.reference_checks``)."""
 
     @property
     def shape_key(self) -> tuple[tuple[int, ...], ...]:
@@ -162,6 +166,8 @@ class DepthMaps:
     uncertainty: np.ndarray | None
     working_resolution: tuple[int, int]
     timings: dict[str, float]
+    warnings: list[str] = field(default_factory=list)
+    """What limits the answer: references that cannot help (``service.reference_checks``)."""
 
 
 class DepthEngine:
@@ -308,28 +314,49 @@ class DepthEngine:
         k_resized = [scale_intrinsics(kv, hw, size) for hw, kv in zip(image_sizes, k, strict=True)]
         images_done = time.perf_counter()
         feed = {"source": source_view}
+        depth_scale = 1.0 / (per_metre * query.unit_scale)
+        warnings = []
         if self.multi_view:
+            relative = ref_from_source(world_to_camera)
             feed |= sampling_feed(
                 self.metadata.attention_layers,
                 self.metadata.attention_strides,
                 self.metadata.hypotheses,
                 self.metadata.sampling_offsets,
                 np.stack(k_resized)[None],
-                ref_from_source(world_to_camera)[None],
+                relative[None],
                 size,
             )
+            warnings = self._reference_warnings(feed, relative, depth_scale)
         return PreparedInput(
             feed=feed,
             references=reference_inputs,
             reference_digests=digests,
             source_size=source_size,
             working_resolution=size,
-            depth_scale=1.0 / (per_metre * query.unit_scale),
+            depth_scale=depth_scale,
             timings={
                 "preprocess": images_done - started,
                 "geometry": time.perf_counter() - images_done,
             },
+            warnings=warnings,
         )
+
+    def _reference_warnings(
+        self, feed: dict[str, np.ndarray], relative: np.ndarray, depth_scale: float
+    ) -> list[str]:
+        """The references that cannot help, read from the finest attention stage's sampling
+        in ``feed``; ``relative`` [N, 4, 4] ref_from_source in model units."""
+        meta = self.metadata
+        finest = int(np.argmin(meta.attention_strides))
+        stage = meta.attention_layers[finest]
+        grid, outside = sampling_names(stage)
+        views = reference_views(
+            feed[grid][0], feed[outside][0], meta.sampling_offsets[finest].index(0.0)
+        )
+        baselines = np.linalg.norm(relative[:, :3, 3], axis=1) * depth_scale
+        depth_range = f"{meta.min_depth:g}-{meta.max_depth:g} {meta.depth_unit}"
+        return reference_warnings(views, stage, baselines, depth_range)
 
     def infer(self, batch: list[PreparedInput]) -> list[dict[str, np.ndarray]]:
         """Run one head session call over requests with the same ``shape_key`` (after the keys
@@ -394,6 +421,7 @@ class DepthEngine:
             uncertainty=None if uncertainty is None else uncertainty.astype(np.float32),
             working_resolution=item.working_resolution,
             timings=dict(item.timings),
+            warnings=list(item.warnings),
         )
         result.timings["postprocess"] = time.perf_counter() - started
         return result

@@ -19,7 +19,7 @@ STAGES = ("queue", "preprocess", "geometry", "reference_keys", "inference", "pos
 
 @dataclass
 class Estimate:
-    """The maps, the decoding warnings, and when encoding the answer started."""
+    """The maps, the warnings (decoding's, then the engine's), and when encoding started."""
 
     maps: DepthMaps
     warnings: list[str]
@@ -67,7 +67,7 @@ async def estimate(
     maps = await run_in_threadpool(engine.finish, item, outputs)
     for stage in STAGES:
         state.metrics.stage.labels(stage).observe(maps.timings.get(stage, 0.0))
-    return Estimate(maps, warnings, encode_started)
+    return Estimate(maps, warnings + maps.warnings, encode_started)
 
 
 async def _disconnected(request: Request) -> None:

@@ -86,7 +86,10 @@ class DepthJSONResponse(BaseModel):
         "references not in the cache, for the whole batch), inference, postprocess, encode"
     )
     warnings: list[str] = Field(
-        description="anything the service changed or ignored in the request"
+        description="anything the service changed or ignored in the request, and each "
+        "reference that cannot help (it sees under 1% of the source, or its epipolar lines are "
+        "under a feature cell long: no baseline); binary answers carry them in X-Warnings, "
+        "joined by '; '"
     )
     request_id: str
 

@@ -163,6 +163,32 @@ def test_a_reference_with_alpha_says_so_every_time(server) -> None:
         assert answer.json()["warnings"] == ["references[0]: alpha channel ignored"]
 
 
+def test_a_reference_that_cannot_help_is_reported(server) -> None:
+    """The source sent again as a reference at its own pose (no baseline: every hypothesis lands
+    on the same point) and a reference 1 km away (it sees none of the source) are named in the
+    answer's warnings, in JSON and in a PNG answer's ``X-Warnings``; the good one is not."""
+    url, _ = server
+    views = example_views()
+    poses = views["poses"]
+    images = [views["jpegs"][0], views["jpegs"][0], views["jpegs"][1]]
+    meta = metadata(poses=poses[[0, 0, 1]].tolist(), working_resolution=[96, 128])
+    answer = httpx.post(f"{url}/depth", **multipart(images, meta), timeout=60)
+    assert answer.status_code == 200
+    (warning,) = answer.json()["warnings"]
+    assert warning.startswith("references[0]: 0 from the source (the poses' unit)")
+    assert "median 0.00 feature cells of layer2" in warning
+
+    far = poses[2].copy()
+    far[:3, 3] += 1000
+    meta["poses"] = [poses[0].tolist(), poses[1].tolist(), far.tolist()]
+    images = [views["jpegs"][0], views["jpegs"][1], views["jpegs"][2]]
+    png = httpx.post(f"{url}/depth?format=png", **multipart(images, meta), timeout=60)
+    assert png.status_code == 200 and png.headers["content-type"] == "image/png"
+    assert png.headers["x-warnings"].startswith("references[1]: sees 0.0% of the source")
+    good = multipart(images, metadata(working_resolution=[96, 128]))
+    assert "x-warnings" not in httpx.post(f"{url}/depth?format=png", **good, timeout=60).headers
+
+
 def png_header_only(width: int, height: int) -> bytes:
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
     chunk = (
@@ -365,6 +391,19 @@ def bad_requests() -> list[tuple[str, dict, int, str]]:
         ),
         ("no content type", {"content": b"hello"}, 415, "Content-Type"),
         ("bad format", {**multipart(good, meta), "params": {"format": "tiff"}}, 422, "format"),
+        (
+            "option in the query",
+            {**multipart(good, meta), "params": {"working_resolution": "96x128"}},
+            422,
+            "unknown parameters ['working_resolution']; /depth takes only format; "
+            "working_resolution goes in the metadata",
+        ),
+        (
+            "unknown query parameter",
+            {**multipart(good, meta), "params": {"fromat": "png"}},
+            422,
+            "query: unknown parameters ['fromat']",
+        ),
         (
             "oversized body",
             {"content": b"x" * (3 * 1024 * 1024), "headers": {"content-type": "application/json"}},

@@ -10,13 +10,32 @@ from starlette.concurrency import run_in_threadpool
 from service.openapi import DEPTH_REQUEST, DEPTH_RESPONSES
 from service.parsing import parse_depth_request
 from service.pipeline import estimate
+from service.problems import HTTPProblem
 from service.responses import choose_format, depth_answer
+from service.schemas import DepthOptions
 from service.state import ServiceState, service_state
 
 router = APIRouter()
 
 CLIENT_CLOSED_REQUEST = 499
 """Logged (never received) when the client hung up before its answer: nginx's convention."""
+QUERY_PARAMETERS = {"format"}
+
+
+def check_query(request: Request) -> None:
+    """422 for a query parameter ``/depth`` does not take: refused, like an unknown metadata
+    field, rather than ignored (a ``?working_resolution=`` would otherwise run at the default)."""
+    unknown = sorted(set(request.query_params) - QUERY_PARAMETERS)
+    if not unknown:
+        return
+    options = [name for name in unknown if name in DepthOptions.model_fields]
+    hint = f"; {', '.join(options)} goes in the metadata" if options else ""
+    raise HTTPProblem(
+        422,
+        "Invalid request",
+        f"query: unknown parameters {unknown}; /depth takes only format{hint}",
+        unknown[0],
+    )
 
 
 @router.post(
@@ -31,6 +50,7 @@ async def depth(
     format: str | None = None,  # noqa: A002
 ) -> Response:
     state.require_ready()
+    check_query(request)
     started = time.perf_counter()
     options, source, references = await parse_depth_request(request, state.settings)
     output_format = choose_format(format, options.format, request.headers.get("accept"))

@@ -80,6 +80,8 @@ def depth_command(args: argparse.Namespace) -> int:
             unit_scale.metres_per_unit,
             args.working_resolution,
         )
+    for warning in result.warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     if args.out.suffix == ".npy":
         data.write_npy(args.out, result.depth)
     else:

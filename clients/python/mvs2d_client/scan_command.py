@@ -78,6 +78,8 @@ def scan_command(args: argparse.Namespace) -> int:
             try:
                 _, result = future.result()
                 resolutions.add(result.working_resolution)
+                for warning in result.warnings:
+                    progress.write(f"warning: {frame.name}: {warning}", file=sys.stderr)
                 if args.eval and frame.depth is not None:
                     metrics.append(
                         depth_metrics(

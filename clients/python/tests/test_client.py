@@ -6,6 +6,7 @@ import threading
 
 import numpy as np
 import pytest
+from conftest import EXAMPLE
 
 from mvs2d_client import (
     AsyncClient,
@@ -16,6 +17,7 @@ from mvs2d_client import (
     ServiceConnectionError,
     UnsupportedMediaTypeError,
 )
+from mvs2d_client.cli import main
 from mvs2d_client.png import encode_png
 
 WORKING = (96, 128)
@@ -167,3 +169,25 @@ def test_a_dead_server_gives_a_clear_connection_error(views) -> None:
         client.model()
     assert "cannot reach http://127.0.0.1:9" in str(caught.value)
     assert not Client("http://127.0.0.1:9").ready()
+
+
+def test_the_servers_warnings_reach_the_caller(server, views, tmp_path, capsys) -> None:
+    """A reference the server says cannot help (the source again, at its own pose: no
+    baseline) comes back in ``DepthResult.warnings``, and ``mvs2d-client depth`` prints it."""
+    request = frames_request(views, references=views["images"][:2], poses=views["poses"][[0, 0, 1]])
+    with Client(server.url) as client:
+        (warning,) = client.depth(**request).warnings
+    assert warning.startswith("references[0]: 0 from the source (the poses' unit)")
+
+    pose_files = []
+    for index, pose in zip((0, 0, 1), views["poses"][[0, 0, 1]], strict=True):
+        pose_files.append(tmp_path / f"pose{len(pose_files)}_{index}.txt")
+        np.savetxt(pose_files[-1], pose)
+    command = ["--server", server.url, "depth", "--source", str(views["images"][0])]
+    command += ["--reference", str(views["images"][0]), "--reference", str(views["images"][1])]
+    command += ["--intrinsics", str(EXAMPLE / "intrinsics.txt")]
+    command += ["--pose-convention", "world_to_camera", "--poses", *map(str, pose_files)]
+    assert main([*command, "--working-resolution", "96x128", "--out", str(tmp_path / "d.png")]) == 0
+    printed = capsys.readouterr()
+    assert f"warning: {warning}" in printed.err.splitlines()
+    assert not any(line.startswith("warning:") for line in printed.out.splitlines())
