@@ -10,6 +10,7 @@ Conventions (see docs/geometry.md):
 from mvs2d_contract.errors import ContractError, GeometryError, InputError
 from mvs2d_contract.intrinsics import (
     as_per_view_intrinsics,
+    principal_point_warnings,
     scale_intrinsics,
     validate_intrinsics,
 )
@@ -29,6 +30,7 @@ __all__ = [
     "GeometryError",
     "InputError",
     "as_per_view_intrinsics",
+    "principal_point_warnings",
     "invert_rigid",
     "ref_from_source",
     "scale_intrinsics",

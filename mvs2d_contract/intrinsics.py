@@ -61,6 +61,29 @@ def validate_intrinsics(intrinsics: np.ndarray) -> None:
             )
 
 
+def principal_point_warnings(intrinsics: np.ndarray, sizes: list[tuple[int, int]]) -> list[str]:
+    """A warning per view whose principal point lies outside its image: most often intrinsics
+    of another image size (ScanNet's 1296x968 colour camera given for 640x480 frames), which
+    the network would take at their word.
+
+    Args:
+        intrinsics: [V, 3, 3] pixels of each view's image, source first.
+        sizes: V (height, width) of the images as sent.
+    """
+    warnings = []
+    for view, (kv, (height, width)) in enumerate(zip(intrinsics, sizes, strict=True)):
+        cx, cy = kv[0, 2], kv[1, 2]
+        if -0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5:
+            continue
+        image = "source" if view == 0 else f"references[{view - 1}]"
+        warnings.append(
+            f"{_FIELD}[{view}]: principal point ({cx:g}, {cy:g}) lies outside the {image} image "
+            f"({width}x{height}): intrinsics of another image size? They are taken in pixels of "
+            "each image as sent"
+        )
+    return warnings
+
+
 def scale_intrinsics(
     intrinsics: np.ndarray, from_size: tuple[int, int], to_size: tuple[int, int]
 ) -> np.ndarray:

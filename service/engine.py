@@ -32,6 +32,7 @@ from mvs2d_contract import (
     ContractError,
     InputError,
     as_per_view_intrinsics,
+    principal_point_warnings,
     ref_from_source,
     scale_intrinsics,
     to_world_to_camera,
@@ -147,7 +148,8 @@ class PreparedInput:
     """Caller units per model depth unit."""
     timings: dict[str, float] = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
-    """References that cannot help (``service.reference_checks``)."""
+    """What limits the answer: principal points outside their images, references that cannot
+    help (``service.reference_checks``)."""
 
     @property
     def shape_key(self) -> tuple[tuple[int, ...], ...]:
@@ -167,7 +169,8 @@ class DepthMaps:
     working_resolution: tuple[int, int]
     timings: dict[str, float]
     warnings: list[str] = field(default_factory=list)
-    """What limits the answer: references that cannot help (``service.reference_checks``)."""
+    """What limits the answer: principal points outside their images, references that cannot
+    help (``service.reference_checks``)."""
 
 
 class DepthEngine:
@@ -315,7 +318,7 @@ class DepthEngine:
         images_done = time.perf_counter()
         feed = {"source": source_view}
         depth_scale = 1.0 / (per_metre * query.unit_scale)
-        warnings = []
+        warnings = principal_point_warnings(k, image_sizes)
         if self.multi_view:
             relative = ref_from_source(world_to_camera)
             feed |= sampling_feed(
@@ -327,7 +330,7 @@ class DepthEngine:
                 relative[None],
                 size,
             )
-            warnings = self._reference_warnings(feed, relative, depth_scale)
+            warnings += self._reference_warnings(feed, relative, depth_scale)
         return PreparedInput(
             feed=feed,
             references=reference_inputs,

@@ -86,7 +86,8 @@ class DepthJSONResponse(BaseModel):
         "references not in the cache, for the whole batch), inference, postprocess, encode"
     )
     warnings: list[str] = Field(
-        description="anything the service changed or ignored in the request, and each "
+        description="anything the service changed or ignored in the request, each view whose "
+        "principal point lies outside its image (intrinsics of another image size?), and each "
         "reference that cannot help (it sees under 1% of the source, or its epipolar lines are "
         "under a feature cell long: no baseline); binary answers carry them in X-Warnings, "
         "joined by '; '"

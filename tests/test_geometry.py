@@ -7,6 +7,7 @@ from mvs2d_contract import (
     GeometryError,
     as_per_view_intrinsics,
     invert_rigid,
+    principal_point_warnings,
     ref_from_source,
     scale_intrinsics,
     to_world_to_camera,
@@ -127,6 +128,21 @@ def test_intrinsics_shared_or_per_view() -> None:
 def test_bad_intrinsics_are_refused_naming_the_view(k, message: str) -> None:
     with pytest.raises(GeometryError, match=message):
         validate_intrinsics(np.stack([K, np.asarray(k, dtype=float)]))
+
+
+def test_a_principal_point_outside_its_image_is_reported() -> None:
+    """ScanNet's colour intrinsics (a 1296x968 camera) given for a 640x480 reference are named;
+    a principal point on the image's outer edge, or inside, is not."""
+    colour = np.array([[1170.19, 0, 647.75], [0, 1170.19, 483.75], [0, 0, 1]])
+    edge = K.copy()
+    edge[:2, 2] = [639.5, -0.5]
+    k = np.stack([K, edge, colour])
+    (warning,) = principal_point_warnings(k, [(480, 640)] * 3)
+    assert warning.startswith(
+        "intrinsics[2]: principal point (647.75, 483.75) lies outside the references[1] image "
+        "(640x480): intrinsics of another image size?"
+    )
+    assert principal_point_warnings(k, [(480, 640), (480, 640), (968, 1296)]) == []
 
 
 def test_resizing_scales_rows_per_axis() -> None:

@@ -189,6 +189,19 @@ def test_a_reference_that_cannot_help_is_reported(server) -> None:
     assert "x-warnings" not in httpx.post(f"{url}/depth?format=png", **good, timeout=60).headers
 
 
+def test_intrinsics_of_another_image_size_are_reported(server) -> None:
+    """The sample's intrinsics doubled, as for 1280x960 images, sent with its 640x480 views:
+    every view's principal point lies outside its image, and the answer says so per view."""
+    url, _ = server
+    doubled = example_views()["K"] * [[2], [2], [1]]
+    meta = metadata(intrinsics=doubled.tolist(), working_resolution=[96, 128])
+    answer = httpx.post(f"{url}/depth", **multipart(jpeg_bytes(), meta), timeout=60)
+    assert answer.status_code == 200
+    warnings = [w for w in answer.json()["warnings"] if w.startswith("intrinsics")]
+    assert [w.split(":")[0] for w in warnings] == [f"intrinsics[{v}]" for v in range(3)]
+    assert "outside the source image (640x480)" in warnings[0]
+
+
 def png_header_only(width: int, height: int) -> bytes:
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
     chunk = (
