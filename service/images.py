@@ -1,9 +1,12 @@
 """Image decoding with the size checked from the header first (no decompression bombs).
 
-JPEG and PNG only, 8- or 16-bit, grey, RGB or RGBA (alpha is dropped, and said so).
+JPEG and PNG only, 8- or 16-bit, grey, RGB or RGBA (alpha is dropped, and said so). A JPEG's
+EXIF orientation is read from its header and not applied: the image is used as stored, and said
+so (a PNG's rare ``eXIf`` chunk is not read).
 """
 
 import struct
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import cv2
@@ -39,7 +42,8 @@ def image_size(data: bytes, field: str, view: int | None) -> tuple[str, int, int
     raise UnsupportedImage(field, "not a JPEG or PNG file", view)
 
 
-def _jpeg_size(data: bytes, field: str, view: int | None) -> tuple[int, int]:
+def _jpeg_segments(data: bytes, field: str, view: int | None) -> Iterator[tuple[int, int]]:
+    """(marker, position of its length field) of each JPEG segment header up to the frame."""
     position = 2
     while position + 4 <= len(data):
         if data[position] != 0xFF:
@@ -48,14 +52,48 @@ def _jpeg_size(data: bytes, field: str, view: int | None) -> tuple[int, int]:
         if marker == 0xFF:  # fill byte
             position += 1
             continue
-        length = struct.unpack(">H", data[position + 2 : position + 4])[0]
+        yield marker, position + 2
+        position += 2 + struct.unpack(">H", data[position + 2 : position + 4])[0]
+
+
+def _jpeg_size(data: bytes, field: str, view: int | None) -> tuple[int, int]:
+    for marker, at in _jpeg_segments(data, field, view):
         if marker in _JPEG_SOF:
-            if position + 9 > len(data):
+            if at + 7 > len(data):
                 break
-            height, width = struct.unpack(">HH", data[position + 5 : position + 9])
+            height, width = struct.unpack(">HH", data[at + 3 : at + 7])
             return height, width
-        position += 2 + length
     raise MalformedImage(field, "truncated or corrupt JPEG (no frame header)", view)
+
+
+def jpeg_orientation(data: bytes, field: str, view: int | None) -> int:
+    """The EXIF Orientation tag (1-8) of a JPEG's APP1 segment; 1 (as stored) where it has none."""
+    for marker, at in _jpeg_segments(data, field, view):
+        if marker in _JPEG_SOF:
+            break
+        if marker == 0xE1 and data[at + 2 : at + 8] == b"Exif\x00\x00":
+            return _tiff_orientation(data[at + 8 : at + struct.unpack(">H", data[at : at + 2])[0]])
+    return 1
+
+
+def _tiff_orientation(tiff: bytes) -> int:
+    """Orientation (tag 0x0112) in IFD0 of an EXIF block's TIFF structure; 1 if absent or
+    unreadable (a damaged EXIF block does not stop the image)."""
+    order = {b"II": "<", b"MM": ">"}.get(tiff[:2])
+    if order is None or len(tiff) < 8:
+        return 1
+    ifd = struct.unpack(order + "I", tiff[4:8])[0]
+    if ifd + 2 > len(tiff):
+        return 1
+    for entry in range(struct.unpack(order + "H", tiff[ifd : ifd + 2])[0]):
+        at = ifd + 2 + 12 * entry
+        if at + 12 > len(tiff):
+            break
+        tag, kind = struct.unpack(order + "HH", tiff[at : at + 4])
+        if tag == 0x0112 and kind == 3:  # SHORT
+            value = struct.unpack(order + "H", tiff[at + 8 : at + 10])[0]
+            return value if 1 <= value <= 8 else 1
+    return 1
 
 
 @dataclass(frozen=True)
@@ -69,6 +107,8 @@ class EncodedImage:
     kind: str
     height: int
     width: int
+    orientation: int = 1
+    """A JPEG's EXIF Orientation (1: as stored; 2-8: a viewer would turn or mirror it)."""
 
     @property
     def may_have_alpha(self) -> bool:
@@ -108,7 +148,34 @@ def read_header(data: bytes, field: str, view: int | None, max_pixels: int) -> E
         raise MalformedImage(field, "truncated JPEG (no end-of-image marker)", view)
     if kind == "png" and b"IEND" not in data[-12:]:
         raise MalformedImage(field, "truncated PNG (no IEND chunk)", view)
-    return EncodedImage(data, field, view, kind, height, width)
+    orientation = jpeg_orientation(data, field, view) if kind == "jpeg" else 1
+    return EncodedImage(data, field, view, kind, height, width, orientation)
+
+
+ORIENTATIONS = {
+    2: "mirrored left to right",
+    3: "turned 180 degrees",
+    4: "mirrored top to bottom",
+    5: "mirrored and turned 90 degrees counter-clockwise",
+    6: "turned 90 degrees clockwise",
+    7: "mirrored and turned 90 degrees clockwise",
+    8: "turned 90 degrees counter-clockwise",
+}
+"""What a viewer does to an image of each EXIF Orientation before showing it."""
+
+
+def header_warnings(encoded: EncodedImage) -> list[str]:
+    """What the service ignores in a header: an EXIF Orientation. The image is used as stored
+    (as OpenCV's ``IMREAD_UNCHANGED`` decodes it), so the caller's intrinsics must be those of
+    the stored pixels, and the depth comes back in them."""
+    if encoded.orientation == 1:
+        return []
+    where = encoded.field if encoded.view is None else f"{encoded.field}[{encoded.view}]"
+    return [
+        f"{where}: EXIF orientation {encoded.orientation} (shown {ORIENTATIONS[encoded.orientation]}"
+        f") ignored: the image is used as stored, {encoded.width}x{encoded.height}, and so are "
+        "its intrinsics and its depth"
+    ]
 
 
 def decode(encoded: EncodedImage) -> tuple[np.ndarray, list[str]]:
@@ -130,4 +197,6 @@ def decode_image(
     data: bytes, field: str, view: int | None, max_pixels: int
 ) -> tuple[np.ndarray, list[str]]:
     """:func:`read_header` then :func:`decode`: (image, warnings)."""
-    return decode(read_header(data, field, view, max_pixels))
+    encoded = read_header(data, field, view, max_pixels)
+    image, warnings = decode(encoded)
+    return image, header_warnings(encoded) + warnings

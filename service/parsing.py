@@ -8,7 +8,7 @@ import numpy as np
 from fastapi import Request
 from starlette.datastructures import UploadFile
 
-from service.images import EncodedImage, decode, read_header
+from service.images import EncodedImage, decode, header_warnings, read_header
 from service.problems import HTTPProblem
 from service.schemas import DepthJSONRequest, DepthOptions
 from service.settings import Settings
@@ -95,7 +95,8 @@ def _base64(text: str, field: str, view: int | None) -> bytes:
 def read_views(
     source: bytes, references: list[bytes], max_pixels: int
 ) -> tuple[list[np.ndarray | EncodedImage], list[str]]:
-    """The views, source first, and the warnings decoding gave (e.g. alpha dropped).
+    """The views, source first, and the warnings their headers and decoding gave (an EXIF
+    orientation ignored, alpha dropped).
 
     Every header is checked here. The source is decoded; a reference is left encoded where
     decoding has nothing to report (no alpha possible), so that the engine decodes it only when
@@ -107,6 +108,7 @@ def read_views(
         ("references", i, r) for i, r in enumerate(references)
     ]:
         encoded = read_header(data, field, view, max_pixels)
+        warnings += header_warnings(encoded)
         if field == "references" and not encoded.may_have_alpha:
             views.append(encoded)
             continue

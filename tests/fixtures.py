@@ -8,6 +8,7 @@ where they are absent; everything else runs on data the project makes or ships.
 
 import json
 import os
+import struct
 from functools import cache
 from pathlib import Path
 
@@ -203,3 +204,15 @@ def network_feed(metadata, inputs: tuple) -> dict[str, np.ndarray]:
 
     arrays = (x.numpy() if hasattr(x, "numpy") else x for x in inputs)
     return graph_feed(metadata, *arrays)
+
+
+def with_exif(jpeg: bytes, orientation: int, order: str) -> bytes:
+    """``jpeg`` with an APP1 EXIF segment after its SOI marker: IFD0 holds an unrelated tag, then
+    Orientation (SHORT), in byte ``order`` (``<``: "II", ``>``: "MM")."""
+    mark = b"II" if order == "<" else b"MM"
+    entries = struct.pack(order + "HHI4s", 0x010F, 2, 4, b"cam\x00")  # Make, ASCII
+    entries += struct.pack(order + "HHIH2x", 0x0112, 3, 1, orientation)
+    tiff = mark + struct.pack(order + "HI", 42, 8) + struct.pack(order + "H", 2) + entries
+    tiff += struct.pack(order + "I", 0)
+    body = b"Exif\x00\x00" + tiff
+    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(body) + 2) + body + jpeg[2:]

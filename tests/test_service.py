@@ -20,7 +20,7 @@ from live_server import running_server
 from mvs2d_contract.runtime import openvino_backend
 from service.engine import DepthEngine, EngineOptions
 
-from fixtures import example_query, example_views
+from fixtures import example_query, example_views, with_exif
 
 
 def jpeg_bytes() -> list[bytes]:
@@ -161,6 +161,22 @@ def test_a_reference_with_alpha_says_so_every_time(server) -> None:
         answer = httpx.post(f"{url}/depth", **multipart(images, meta), timeout=60)
         assert answer.status_code == 200
         assert answer.json()["warnings"] == ["references[0]: alpha channel ignored"]
+
+
+def test_an_exif_orientation_is_reported_every_time(server) -> None:
+    """A JPEG's EXIF orientation is not applied; the answer says so, for the source and for a
+    reference whose keys are cached on the second request (it is not decoded again)."""
+    url, _ = server
+    good = jpeg_bytes()
+    images = [with_exif(good[0], 3, "<"), with_exif(good[1], 8, ">"), good[2]]
+    meta = metadata(format="json", working_resolution=[96, 128])
+    for _ in range(2):
+        answer = httpx.post(f"{url}/depth", **multipart(images, meta), timeout=60)
+        assert answer.status_code == 200
+        assert [w.split(" (")[0] for w in answer.json()["warnings"]] == [
+            "source: EXIF orientation 3",
+            "references[0]: EXIF orientation 8",
+        ]
 
 
 def test_a_reference_that_cannot_help_is_reported(server) -> None:
