@@ -66,7 +66,7 @@ def scan_command(args: argparse.Namespace) -> int:
             args.working_resolution,
         )
         scan_outputs.write_frame(out, frame, result, args.min_confidence, metres_per_unit)
-        return frame, result
+        return [frames[i].name for i in chosen], result
 
     with (
         Client(args.server, timeout=args.timeout, retries=args.retries) as client,
@@ -76,10 +76,13 @@ def scan_command(args: argparse.Namespace) -> int:
         for future in as_completed(futures):
             frame = frames[futures[future]]
             try:
-                _, result = future.result()
+                references, result = future.result()
                 resolutions.add(result.working_resolution)
                 for warning in result.warnings:
-                    progress.write(f"warning: {frame.name}: {warning}", file=sys.stderr)
+                    progress.write(
+                        f"warning: {frame.name} (references {', '.join(references)}): {warning}",
+                        file=sys.stderr,
+                    )
                 if args.eval and frame.depth is not None:
                     metrics.append(
                         depth_metrics(

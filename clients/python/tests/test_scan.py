@@ -101,3 +101,25 @@ def test_a_malformed_working_resolution_is_a_usage_error(text: str, capsys) -> N
     assert f"expected HxW in pixels such as 288x384, got {text!r}" in capsys.readouterr().err
     args = build_parser().parse_args(["scan", "f", "--out", "o", "--working-resolution", "288X384"])
     assert args.working_resolution == (288, 384)
+
+
+def test_scan_prints_the_servers_warnings_per_frame(server, tmp_path: Path, capsys) -> None:
+    """A frame saved with an EXIF orientation (which the server does not apply, and says so):
+    the scan prints the warning for that frame and for each frame that used it as a reference,
+    naming the frame and its references."""
+    folder = make_scannet_folder(tmp_path / "scene")
+    turned = folder / "rgb" / "000002.jpg"
+    exif = Image.Exif()
+    exif[0x0112] = 6
+    with Image.open(turned) as image:
+        image.load()
+    image.save(turned, quality=95, exif=exif)
+    command = ["--server", server.url, "scan", str(folder), "--out", str(tmp_path / "out")]
+    assert main([*command, "--pose-convention", "camera_to_world"]) == 0
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "warning:" in line]
+    assert any(
+        re.search(r"warning: 000002 \(references [0-9, ]+\): source: EXIF orientation 6", w)
+        for w in warnings
+    ), warnings
+    as_reference = [w for w in warnings if "references[" in w and "EXIF orientation 6" in w]
+    assert as_reference and all("000002" in w.split(": references[")[0] for w in as_reference)
