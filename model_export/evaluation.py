@@ -11,7 +11,7 @@ import json
 import sys
 import zlib
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -29,6 +29,7 @@ from model_export.official import load_official_checkpoint
 from model_export.plane_sweep import plane_sweep_depth
 from mvs2d_contract import POSE_CONVENTIONS, ContractError, scale_intrinsics, to_world_to_camera
 from mvs2d_contract.onnx_io import ModelMetadata, graph_feed, load_model
+from mvs2d_contract.rotation_refinement import refined_poses
 from mvs2d_contract.runtime import (
     ExecutionPath,
     PathUnavailable,
@@ -140,6 +141,24 @@ def onnx_predictor(
         return torch.from_numpy(depth)
 
     return predict, metadata
+
+
+def rotation_refining(predict: Predictor) -> Predictor:
+    """``predict`` run twice, each reference's rotation refined in between through the first
+    pass's depth, as the service does with ``refine_rotations``."""
+
+    def refined(source, references, intrinsics, ref_from_source) -> torch.Tensor:
+        depth = predict(source, references, intrinsics, ref_from_source)[0, 0].float().numpy()
+        poses, _ = refined_poses(
+            source[0].numpy(),
+            list(references[0].numpy()),
+            intrinsics[0].double().numpy(),
+            ref_from_source[0].double().numpy(),
+            depth,
+        )
+        return predict(source, references, intrinsics, torch.from_numpy(poses).float()[None])
+
+    return refined
 
 
 def plane_sweep_predictor(min_depth: float, max_depth: float, count: int) -> Predictor:
@@ -340,6 +359,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--plane-sweep", action="store_true", help="add the plane-sweep baseline")
     parser.add_argument(
+        "--refine-rotations",
+        action="store_true",
+        help="also each model with its references' rotations refined (run twice; the "
+        "service's refine_rotations), rows named 'NAME, rotations refined'",
+    )
+    parser.add_argument(
         "--synthetic", type=int, default=0, metavar="N", help="first N test-split scenes"
     )
     parser.add_argument(
@@ -417,6 +442,11 @@ def main(argv: list[str] | None = None) -> int:
             methods.append(Method.of_onnx(name, Path(path), ExecutionPath(provider, precision)))
         except ContractError as err:
             parser.error(f"--onnx {spec}: {err}")
+    if args.refine_rotations:
+        methods += [
+            replace(m, name=f"{m.name}, rotations refined", predict=rotation_refining(m.predict))
+            for m in methods
+        ]
     if args.plane_sweep:
         first = methods[0] if methods else None
         low, high = first.depth_range if first else (0.3, 10.1)

@@ -9,13 +9,17 @@ A multi-view model runs as two sessions, split at the reference keys (``mvs2d_co
 each reference image's keys are computed once and kept in a bounded cache
 (``service.reference_cache``), so an image that serves as a reference again costs only its
 attention; one sent encoded (the HTTP layer's JPEG/PNG bytes) is not even decoded again.
+
+A query may ask for its references' rotations to be refined (``refine_rotations``): the first
+pass's depth feeds ``mvs2d_contract.rotation_refinement``, and :meth:`DepthEngine.second_pass`
+prepares the head again with the refined poses (the references' keys do not depend on them).
 """
 
 import hashlib
 import itertools
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +52,7 @@ from mvs2d_contract.onnx_io import (
     sampling_names,
 )
 from mvs2d_contract.poses import Axes, PoseConvention
+from mvs2d_contract.rotation_refinement import refined_poses
 from mvs2d_contract.runtime import (
     ModelSessions,
     PathChoice,
@@ -129,6 +134,23 @@ class DepthQuery:
     working_resolution: tuple[int, int] | None = None
     """(H, W) multiples of 32; default: the model's training pixel count at the source's
     aspect ratio."""
+    refine_rotations: bool = False
+    """Run twice: the references' rotations refined through the first pass's depth
+    (``mvs2d_contract.rotation_refinement``). For poses off by about a degree; it makes the depth
+    of correct poses worse."""
+
+
+@dataclass(frozen=True)
+class Cameras:
+    """What a second pass needs to refine the references' rotations: every view at the working
+    resolution and its intrinsics there, and the poses the first pass used."""
+
+    reference_views: list[np.ndarray]
+    """N images [3, H, W] float32 in [0, 1]."""
+    intrinsics: np.ndarray
+    """[N+1, 3, 3] pixels at the working resolution, source first."""
+    ref_from_source: np.ndarray
+    """[N, 4, 4] in the model's depth unit."""
 
 
 @dataclass
@@ -150,6 +172,10 @@ class PreparedInput:
     warnings: list[str] = field(default_factory=list)
     """What limits the answer: principal points outside their images, references that cannot
     help (``service.reference_checks``)."""
+    cameras: Cameras | None = None
+    """Set where the query asks for refined rotations and this is its first pass."""
+    rotation_corrections_deg: list[float] | None = None
+    """Per reference, the angle its rotation was turned by (a refined second pass)."""
 
     @property
     def shape_key(self) -> tuple[tuple[int, ...], ...]:
@@ -171,6 +197,8 @@ class DepthMaps:
     warnings: list[str] = field(default_factory=list)
     """What limits the answer: principal points outside their images, references that cannot
     help (``service.reference_checks``)."""
+    rotation_corrections_deg: list[float] | None = None
+    """Per reference, the angle its rotation was turned by, where the query asked to refine."""
 
 
 class DepthEngine:
@@ -270,6 +298,8 @@ class DepthEngine:
         source, references, poses = query.source, query.references, query.poses
         if self.multi_view and not references:
             raise InputError("references", "this model needs at least one reference image")
+        if query.refine_rotations and not self.multi_view:
+            raise InputError("refine_rotations", "this model takes no references to refine")
         if len(references) > self.options.max_references:
             raise InputError(
                 "references", f"{len(references)} given; at most {self.options.max_references}"
@@ -304,14 +334,17 @@ class DepthEngine:
         write_view(source_image, source_white, source_view[0])
         digests, reference_inputs = [], []
         keeps = self.reference_cache.keeps
+        views_kept = []  # every reference's view, where a second pass will refine its rotation
         for reference in checked if self.multi_view else ():
             # Without a cache a reference needs no digest, only a name no other one has.
             name = reference_digest(reference, size) if keeps else next(self._unnamed).to_bytes(8)
             digests.append(name)
             held = self.reference_cache.get(name) if keeps else None
-            if held is None:
-                held = np.empty((3, *size), dtype=np.float32)
-                write_view(*_decoded(reference), held)
+            if held is None or query.refine_rotations:
+                view = np.empty((3, *size), dtype=np.float32)
+                write_view(*_decoded(reference), view)
+                views_kept.append(view)
+                held = view if held is None else held
             reference_inputs.append(held)
         image_sizes = [source_size] + [_image_size(r) for r in checked]
         k_resized = [scale_intrinsics(kv, hw, size) for hw, kv in zip(image_sizes, k, strict=True)]
@@ -331,6 +364,9 @@ class DepthEngine:
                 size,
             )
             warnings += self._reference_warnings(feed, relative, depth_scale)
+        cameras = (
+            Cameras(views_kept, np.stack(k_resized), relative) if query.refine_rotations else None
+        )
         return PreparedInput(
             feed=feed,
             references=reference_inputs,
@@ -343,6 +379,37 @@ class DepthEngine:
                 "geometry": time.perf_counter() - images_done,
             },
             warnings=warnings,
+            cameras=cameras,
+        )
+
+    def second_pass(self, item: PreparedInput, outputs: dict[str, np.ndarray]) -> PreparedInput:
+        """``item`` again with each reference's rotation refined through the depth of its first
+        pass (``outputs``), for :meth:`infer`; the references' keys are those of the first."""
+        started = time.perf_counter()
+        cameras = item.cameras
+        if cameras is None:
+            raise ValueError("second_pass needs a first pass prepared with refine_rotations")
+        poses, angles = refined_poses(
+            item.feed["source"][0],
+            cameras.reference_views,
+            cameras.intrinsics,
+            cameras.ref_from_source,
+            outputs["depth"],
+        )
+        meta = self.metadata
+        feed = {"source": item.feed["source"]} | sampling_feed(
+            meta.attention_layers,
+            meta.attention_strides,
+            meta.hypotheses,
+            meta.sampling_offsets,
+            cameras.intrinsics[None],
+            poses[None],
+            item.working_resolution,
+        )
+        timings = dict(item.timings, refine=time.perf_counter() - started)
+        timings["first_inference"] = timings.pop("inference")
+        return replace(
+            item, feed=feed, cameras=None, timings=timings, rotation_corrections_deg=angles.tolist()
         )
 
     def _reference_warnings(
@@ -385,7 +452,9 @@ class DepthEngine:
         done = time.perf_counter()
         for item in batch:
             if self.multi_view:
-                item.timings["reference_keys"] = keys_done - started
+                spent = item.timings.get("reference_keys", 0.0)  # a second pass adds its own
+                item.timings["reference_keys"] = spent + keys_done - started
+                item.references = [keys[d] for d in item.reference_digests]  # for a second pass
             item.timings["inference"] = done - keys_done
         return [
             {name: out[i, 0] for name, out in zip(self.output_names, outputs, strict=True)}
@@ -425,14 +494,22 @@ class DepthEngine:
             working_resolution=item.working_resolution,
             timings=dict(item.timings),
             warnings=list(item.warnings),
+            rotation_corrections_deg=item.rotation_corrections_deg,
         )
+        if "first_inference" in result.timings:
+            result.timings["inference"] += result.timings.pop("first_inference")
         result.timings["postprocess"] = time.perf_counter() - started
         return result
 
     def estimate(self, query: DepthQuery) -> DepthMaps:
-        """Depth of one request: :meth:`prepare`, :meth:`infer`, :meth:`finish`."""
+        """Depth of one request: :meth:`prepare`, :meth:`infer` (again after
+        :meth:`second_pass` where the query refines rotations), :meth:`finish`."""
         item = self.prepare(query)
-        return self.finish(item, self.infer([item])[0])
+        outputs = self.infer([item])[0]
+        if item.cameras is not None:
+            item = self.second_pass(item, outputs)
+            outputs = self.infer([item])[0]
+        return self.finish(item, outputs)
 
 
 CheckedReference = EncodedImage | tuple[np.ndarray, float]

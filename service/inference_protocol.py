@@ -4,8 +4,8 @@ response tensors, in the JSON form and with the binary tensor extension.
 Inputs: ``source`` BYTES [1] and ``references`` BYTES [N] (encoded JPEG or PNG; in JSON, base64
 strings), ``intrinsics`` FP32/FP64 [3, 3] or [N+1, 3, 3], ``poses`` FP32/FP64 [N+1, 4, 4].
 Request parameters: ``pose_convention`` (required), ``axes``, ``unit_scale``,
-``working_resolution`` ("HxW"), ``binary_data_output``. Outputs: ``depth``, ``confidence`` and,
-where the model has it, ``uncertainty``, FP32 [H, W].
+``refine_rotations`` (bool), ``working_resolution`` ("HxW"), ``binary_data_output``. Outputs:
+``depth``, ``confidence`` and, where the model has it, ``uncertainty``, FP32 [H, W].
 """
 
 import base64
@@ -24,7 +24,14 @@ HEADER_LENGTH = "Inference-Header-Content-Length"
 IMAGE_INPUTS = ("source", "references")
 CAMERA_INPUTS = ("intrinsics", "poses")
 NUMERIC = {"FP32": "<f4", "FP64": "<f8"}
-PARAMETERS = ("pose_convention", "axes", "unit_scale", "working_resolution", "binary_data_output")
+PARAMETERS = (
+    "pose_convention",
+    "axes",
+    "unit_scale",
+    "refine_rotations",
+    "working_resolution",
+    "binary_data_output",
+)
 
 
 @dataclass
@@ -99,7 +106,7 @@ def parse_infer_request(header: dict, binary: bytes) -> InferRequest:
     unknown = sorted(set(parameters) - set(PARAMETERS))
     if unknown:
         raise _bad(f"parameters: unknown {unknown}; expected {list(PARAMETERS)}", "parameters", 422)
-    options = {key: parameters[key] for key in PARAMETERS[:3] if key in parameters}
+    options = {key: parameters[key] for key in PARAMETERS[:4] if key in parameters}
     if "working_resolution" in parameters:
         options["working_resolution"] = _resolution(parameters["working_resolution"])
     options["intrinsics"] = tensors["intrinsics"].tolist()

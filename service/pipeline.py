@@ -7,14 +7,22 @@ from dataclasses import dataclass
 from fastapi import Request
 from starlette.concurrency import run_in_threadpool
 
-from service.engine import DepthMaps, DepthQuery
+from service.engine import DepthMaps, DepthQuery, PreparedInput
 from service.parsing import camera_arrays, read_views
 from service.problems import busy, timed_out
 from service.queue import ClientDisconnected, QueueFull
 from service.schemas import DepthOptions
 from service.state import ServiceState
 
-STAGES = ("queue", "preprocess", "geometry", "reference_keys", "inference", "postprocess")
+STAGES = (
+    "queue",
+    "preprocess",
+    "geometry",
+    "reference_keys",
+    "inference",
+    "refine",
+    "postprocess",
+)
 
 
 @dataclass
@@ -36,7 +44,7 @@ async def estimate(
 ) -> Estimate | None:
     """Run one request (``started``: when its parsing began); None when the client hung up
     while it waited. Raises the service's problems (503 busy or timed out, input errors)."""
-    queue = state.require_ready()
+    state.require_ready()
     settings, engine = state.settings, state.engine
     images, warnings = await run_in_threadpool(read_views, source, references, settings.max_pixels)
     intrinsics, poses = camera_arrays(options)
@@ -49,25 +57,35 @@ async def estimate(
         options.axes,
         options.unit_scale,
         options.working_resolution,
+        options.refine_rotations,
     )
     item = await run_in_threadpool(engine.prepare, query)
     prepared = item.timings["preprocess"] + item.timings["geometry"]
     item.timings["decode"] = time.perf_counter() - started - prepared
-    try:
-        outputs = await queue.submit(
-            item, settings.request_timeout_s, lambda: _disconnected(request)
-        )
-    except QueueFull:
-        raise busy() from None
-    except TimeoutError:
-        raise timed_out(settings.request_timeout_s) from None
-    except ClientDisconnected:
+    outputs = await _infer(state, request, item)
+    if outputs is not None and item.cameras is not None:
+        item = await run_in_threadpool(engine.second_pass, item, outputs)
+        outputs = await _infer(state, request, item)
+    if outputs is None:
         return None
     encode_started = time.perf_counter()
     maps = await run_in_threadpool(engine.finish, item, outputs)
     for stage in STAGES:
         state.metrics.stage.labels(stage).observe(maps.timings.get(stage, 0.0))
     return Estimate(maps, warnings + maps.warnings, encode_started)
+
+
+async def _infer(state: ServiceState, request: Request, item: PreparedInput) -> dict | None:
+    """One pass through the inference queue; None when the client hung up while it waited."""
+    timeout = state.settings.request_timeout_s
+    try:
+        return await state.require_ready().submit(item, timeout, lambda: _disconnected(request))
+    except QueueFull:
+        raise busy() from None
+    except TimeoutError:
+        raise timed_out(timeout) from None
+    except ClientDisconnected:
+        return None
 
 
 async def _disconnected(request: Request) -> None:

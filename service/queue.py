@@ -145,7 +145,8 @@ class InferenceQueue:
             return
         started = time.perf_counter()
         for job in live:
-            job.item.timings["queue"] = started - job.enqueued
+            waited = job.item.timings.get("queue", 0.0)  # a second pass waits again
+            job.item.timings["queue"] = waited + started - job.enqueued
         self.on_batch(len(live))
         try:
             outputs = await loop.run_in_executor(

@@ -42,7 +42,8 @@ def depth_answer(
     encode_started: float,
 ) -> Response:
     """The answer body in ``output_format`` with X-Model-Id, X-Depth-Unit,
-    X-Working-Resolution and (binary formats) Server-Timing and X-Warnings headers."""
+    X-Working-Resolution, X-Rotation-Corrections-Deg (where rotations were refined) and (binary
+    formats) Server-Timing and X-Warnings headers."""
     timings = dict(maps.timings)
     unit = "m" if options.unit_scale == 1 else f"caller unit ({options.unit_scale:g} m)"
     height, width = maps.working_resolution
@@ -51,6 +52,9 @@ def depth_answer(
         "X-Depth-Unit": unit,
         "X-Working-Resolution": f"{height}x{width}",
     }
+    corrections = maps.rotation_corrections_deg
+    if corrections is not None:
+        headers["X-Rotation-Corrections-Deg"] = ",".join(f"{a:.4f}" for a in corrections)
     if output_format == "json":
         m = engine.metadata
         timings["encode"] = time.perf_counter() - encode_started
@@ -68,6 +72,7 @@ def depth_answer(
                 training_data=m.training_data,
             ),
             working_resolution=[height, width],
+            rotation_corrections_deg=corrections,
             timings_ms={k: round(v * 1000, 3) for k, v in timings.items()},
             warnings=warnings,
             request_id=request_id,

@@ -40,6 +40,15 @@ class DepthOptions(BaseModel):
         description="[height, width] the network runs at (multiples of 32); default: the model's "
         "(GET /v1/model: default_working_resolution).",
     )
+    refine_rotations: bool = Field(
+        False,
+        description="Run twice, each reference's rotation refined in between by aligning it "
+        "with the source through the first pass's depth (translations kept). For poses off by "
+        "about a degree (SLAM, phone AR): on the synthetic test split at 288x384 it takes "
+        "AbsRel under 1 degree / 2 cm of error from 0.183 to 0.159, but that of correct poses "
+        "from 0.124 to 0.145, and at 192x256 it does not pay. The answer gives each "
+        "correction's angle.",
+    )
     format: OutputFormat | None = Field(
         None, description="Answer format (also as ?format= or via Accept): npz, json or png."
     )
@@ -80,10 +89,16 @@ class DepthJSONResponse(BaseModel):
     units: dict[str, str]
     model: ModelIdentity
     working_resolution: list[int]
+    rotation_corrections_deg: list[float] | None = Field(
+        None,
+        description="with refine_rotations: per reference, the angle in degrees its rotation "
+        "was turned by (also the X-Rotation-Corrections-Deg header)",
+    )
     timings_ms: dict[str, float] = Field(
         description="milliseconds per stage: decode, preprocess (which includes decoding the "
         "references whose keys were not cached), geometry, queue, reference_keys (the keys of "
-        "references not in the cache, for the whole batch), inference, postprocess, encode"
+        "references not in the cache, for the whole batch), inference (both passes with "
+        "refine_rotations), refine (the rotations' search), postprocess, encode"
     )
     warnings: list[str] = Field(
         description="anything the service changed or ignored in the request, each view whose "

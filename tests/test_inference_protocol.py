@@ -84,6 +84,17 @@ def test_v2_depth_equals_depth(server, binary: bool) -> None:
     )
 
 
+def test_refined_rotations_are_a_response_parameter(server) -> None:
+    client = triton.InferenceServerClient(server.removeprefix("http://"), network_timeout=120)
+    result = client.infer(
+        "mvs2d", v2_inputs(True), parameters={**PARAMETERS, "refine_rotations": True}
+    )
+    corrections = result.get_response()["parameters"]["rotation_corrections_deg"].split(",")
+    assert len(corrections) == 2 and all(0 <= float(a) <= 2.0 for a in corrections)
+    plain = client.infer("mvs2d", v2_inputs(True), parameters=PARAMETERS).get_response()
+    assert "rotation_corrections_deg" not in plain["parameters"]
+
+
 def test_metadata_and_health(server) -> None:
     client = triton.InferenceServerClient(server.removeprefix("http://"))
     assert client.is_server_live() and client.is_server_ready() and client.is_model_ready("mvs2d")

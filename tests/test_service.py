@@ -163,6 +163,23 @@ def test_a_reference_with_alpha_says_so_every_time(server) -> None:
         assert answer.json()["warnings"] == ["references[0]: alpha channel ignored"]
 
 
+def test_refined_rotations_are_reported(server) -> None:
+    """``refine_rotations`` runs the second pass and says how far each reference was turned, in
+    JSON and in a binary answer's header; without it neither appears."""
+    url, _ = server
+    meta = metadata(working_resolution=[96, 128], refine_rotations=True)
+    body = httpx.post(f"{url}/depth", **multipart(jpeg_bytes(), meta), timeout=60).json()
+    corrections = body["rotation_corrections_deg"]
+    assert len(corrections) == 2 and all(0 <= a <= 2.0 for a in corrections)
+    assert body["timings_ms"]["refine"] > 0
+    png = httpx.post(f"{url}/depth?format=png", **multipart(jpeg_bytes(), meta), timeout=60)
+    header = png.headers["x-rotation-corrections-deg"]
+    assert [float(a) for a in header.split(",")] == pytest.approx(corrections, abs=1e-4)
+    plain = metadata(working_resolution=[96, 128])
+    body = httpx.post(f"{url}/depth", **multipart(jpeg_bytes(), plain), timeout=60).json()
+    assert "rotation_corrections_deg" not in body
+
+
 def test_an_exif_orientation_is_reported_every_time(server) -> None:
     """A JPEG's EXIF orientation is not applied; the answer says so, for the source and for a
     reference whose keys are cached on the second request (it is not decoded again)."""

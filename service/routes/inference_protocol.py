@@ -123,6 +123,10 @@ async def infer(request: Request, state: State) -> Response:
             "warnings": "; ".join(result.warnings),
         },
     }
+    if result.maps.rotation_corrections_deg is not None:
+        meta["parameters"]["rotation_corrections_deg"] = ",".join(
+            f"{a:.4f}" for a in result.maps.rotation_corrections_deg
+        )
     body, header_length = await run_in_threadpool(infer_response, parsed, result.maps, meta)
     if header_length is None:
         return Response(body, media_type="application/json")

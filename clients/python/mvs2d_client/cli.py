@@ -79,6 +79,7 @@ def depth_command(args: argparse.Namespace) -> int:
             args.axes,
             unit_scale.metres_per_unit,
             args.working_resolution,
+            args.refine_rotations,
         )
     for warning in result.warnings:
         print(f"warning: {warning}", file=sys.stderr)
@@ -93,6 +94,9 @@ def depth_command(args: argparse.Namespace) -> int:
         f"wrote {args.out} ({result.depth.shape[1]}x{result.depth.shape[0]}, model "
         f"{result.model_id}, working resolution {width} wide x {height} high)"
     )
+    if result.rotation_corrections_deg is not None:
+        turned = ", ".join(f"{a:.2f}" for a in result.rotation_corrections_deg)
+        print(f"references' rotations refined by {turned} degrees")
     print(units_line(unit_scale))
     return 0
 
@@ -113,7 +117,8 @@ def _working_resolution_option(text: str) -> tuple[int, int]:
 
 
 def _request_options() -> argparse.ArgumentParser:
-    """What ``depth`` and ``scan`` ask of every request: --working-resolution."""
+    """What ``depth`` and ``scan`` ask of every request: --working-resolution and
+    --refine-rotations."""
     options = argparse.ArgumentParser(add_help=False)
     options.add_argument(
         "--working-resolution",
@@ -121,6 +126,12 @@ def _request_options() -> argparse.ArgumentParser:
         metavar="HxW",
         help="the size the network runs at, height x width (multiples of 32; e.g. 480x640: "
         "finer depth, slower); default: the model's (GET /v1/model)",
+    )
+    options.add_argument(
+        "--refine-rotations",
+        action="store_true",
+        help="for poses off by about a degree (SLAM, phone AR): the server refines each "
+        "reference's rotation and runs twice; it makes the depth of correct poses worse",
     )
     return options
 

@@ -37,6 +37,8 @@ class DepthResult:
     timings_ms: dict[str, float]
     request_id: str
     warnings: list[str] = field(default_factory=list)
+    rotation_corrections_deg: list[float] | None = None
+    """With ``refine_rotations``: per reference, the angle its rotation was turned by."""
 
 
 @dataclass(frozen=True)
@@ -82,6 +84,7 @@ def build_depth_request(
     axes: str,
     unit_scale: float,
     working_resolution: tuple[int, int] | None,
+    refine_rotations: bool = False,
 ) -> dict:
     """httpx keyword arguments for ``POST /depth`` (multipart, npz answer)."""
     files = [("source", _image_bytes(source, "source"))]
@@ -96,6 +99,8 @@ def build_depth_request(
     }
     if working_resolution is not None:
         metadata["working_resolution"] = list(working_resolution)
+    if refine_rotations:
+        metadata["refine_rotations"] = True
     return {"files": files, "data": {"metadata": json.dumps(metadata)}}
 
 
@@ -108,6 +113,7 @@ def parse_depth_response(response: httpx.Response) -> DepthResult:
             timings[name] = float(duration)
     height, _, width = response.headers.get("x-working-resolution", "0x0").partition("x")
     warnings = response.headers.get("x-warnings")
+    corrections = response.headers.get("x-rotation-corrections-deg")
     return DepthResult(
         depth=arrays["depth"],
         confidence=arrays["confidence"],
@@ -118,6 +124,9 @@ def parse_depth_response(response: httpx.Response) -> DepthResult:
         timings_ms=timings,
         request_id=response.headers.get("x-request-id", ""),
         warnings=warnings.split("; ") if warnings else [],
+        rotation_corrections_deg=[float(a) for a in corrections.split(",")]
+        if corrections
+        else None,
     )
 
 
@@ -198,8 +207,11 @@ class Client:
         axes: str = "opencv",
         unit_scale: float = 1.0,
         working_resolution: tuple[int, int] | None = None,
+        refine_rotations: bool = False,
     ) -> DepthResult:
-        """Depth of ``source`` from ``references``; see the README for the conventions."""
+        """Depth of ``source`` from ``references``; see the README for the conventions.
+        ``refine_rotations``: for poses off by about a degree (the server refines each
+        reference's rotation and runs twice; it makes the depth of correct poses worse)."""
         request = build_depth_request(
             source,
             references,
@@ -209,6 +221,7 @@ class Client:
             axes,
             unit_scale,
             working_resolution,
+            refine_rotations,
         )
         return parse_depth_response(self._send("POST", "/depth", **request))
 
@@ -269,6 +282,7 @@ class AsyncClient:
         axes: str = "opencv",
         unit_scale: float = 1.0,
         working_resolution: tuple[int, int] | None = None,
+        refine_rotations: bool = False,
     ) -> DepthResult:
         request = build_depth_request(
             source,
@@ -279,6 +293,7 @@ class AsyncClient:
             axes,
             unit_scale,
             working_resolution,
+            refine_rotations,
         )
         return parse_depth_response(await self._send("POST", "/depth", **request))
 

@@ -64,6 +64,7 @@ def scan_command(args: argparse.Namespace) -> int:
             args.axes,
             metres_per_unit,
             args.working_resolution,
+            args.refine_rotations,
         )
         scan_outputs.write_frame(out, frame, result, args.min_confidence, metres_per_unit)
         return [frames[i].name for i in chosen], result

@@ -191,3 +191,21 @@ def test_the_servers_warnings_reach_the_caller(server, views, tmp_path, capsys) 
     printed = capsys.readouterr()
     assert f"warning: {warning}" in printed.err.splitlines()
     assert not any(line.startswith("warning:") for line in printed.out.splitlines())
+
+
+def test_refined_rotations_come_back(server, views, capsys, tmp_path) -> None:
+    with Client(server.url) as client:
+        result = client.depth(**frames_request(views), refine_rotations=True)
+        plain = client.depth(**frames_request(views))
+    assert len(result.rotation_corrections_deg) == 2 and plain.rotation_corrections_deg is None
+    pose_files = []
+    for index, pose in enumerate(views["poses"]):
+        pose_files.append(tmp_path / f"pose{index}.txt")
+        np.savetxt(pose_files[-1], pose)
+    command = ["--server", server.url, "depth", "--source", str(views["images"][0])]
+    for image in views["images"][1:]:
+        command += ["--reference", str(image)]
+    command += ["--intrinsics", str(EXAMPLE / "intrinsics.txt"), "--refine-rotations"]
+    command += ["--pose-convention", "world_to_camera", "--poses", *map(str, pose_files)]
+    assert main([*command, "--working-resolution", "96x128", "--out", str(tmp_path / "d.npy")]) == 0
+    assert "references' rotations refined by " in capsys.readouterr().out

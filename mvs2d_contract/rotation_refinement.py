@@ -1,0 +1,133 @@
+"""Each reference's rotation refined by dense photometric alignment through the network's depth.
+
+A rotation error of a degree moves a reference's epipolar lines by about a feature cell at
+288x384 (more at finer working resolutions), and no tolerance in the matching removes the bias
+it leaves in the triangulated depth. Given the depth of a first pass, the rotation of each
+reference about its own camera centre is searched for the one under which the reference,
+warped into the source through that depth, looks most like the source (the mean absolute
+difference of blurred grey levels over the pixels that land inside it); the network then runs
+again with those rotations. The translations are kept as given.
+
+The search is a pattern search: steps of :data:`STEPS_DEG` along each axis of a rotation vector,
+within :data:`MAX_CORRECTION_DEG` of the given rotation.
+"""
+
+import cv2
+import numpy as np
+
+STEPS_DEG = (0.5, 0.25, 0.125, 0.0625)
+MAX_CORRECTION_DEG = 2.0
+BLUR_SIGMA_PX = 1.0
+"""Gaussian blur of both grey images, in pixels of the working resolution."""
+MIN_INSIDE_SHARE = 0.1
+"""A rotation under which less of the source than this lands inside the reference is refused."""
+GREY_WEIGHTS = np.array([0.299, 0.587, 0.114], dtype=np.float32)
+
+
+def grey_view(view: np.ndarray) -> np.ndarray:
+    """[H, W] float32 blurred grey levels of a network view [3, H, W] in [0, 1]."""
+    grey = np.tensordot(GREY_WEIGHTS, view, axes=1).astype(np.float32)
+    return cv2.GaussianBlur(grey, (0, 0), BLUR_SIGMA_PX)
+
+
+def rotation_matrix(vector: np.ndarray) -> np.ndarray:
+    """The 3x3 rotation of a rotation vector (axis times angle in radians; Rodrigues)."""
+    return cv2.Rodrigues(np.asarray(vector, dtype=np.float64))[0]
+
+
+def turned(ref_from_source: np.ndarray, vector: np.ndarray) -> np.ndarray:
+    """``ref_from_source`` [4, 4] turned by ``vector`` about the reference camera's centre: R' =
+    dR R and t' = dR t, which keeps the centre -R^T t."""
+    correction = rotation_matrix(vector)
+    out = ref_from_source.copy()
+    out[:3, :3] = correction @ ref_from_source[:3, :3]
+    out[:3, 3] = correction @ ref_from_source[:3, 3]
+    return out
+
+
+class PhotometricCost:
+    """The mean absolute grey-level difference between the source and one reference warped into
+    it through the source's depth, as a function of the reference's pose."""
+
+    def __init__(
+        self,
+        source_grey: np.ndarray,
+        reference_grey: np.ndarray,
+        k_source: np.ndarray,
+        k_reference: np.ndarray,
+        depth: np.ndarray,
+    ) -> None:
+        """Greys [H, W] (:func:`grey_view`), intrinsics [3, 3] at H x W, depth [H, W] in the
+        poses' unit (the first pass's, at the working resolution)."""
+        height, width = depth.shape
+        ys, xs = np.mgrid[0:height, 0:width]
+        pixels = np.stack([xs.ravel(), ys.ravel(), np.ones(height * width)])
+        self.points = np.linalg.inv(k_source) @ pixels * depth.ravel()  # [3, HW]
+        self.source = source_grey.ravel()
+        self.reference, self.k = reference_grey, np.asarray(k_reference, dtype=np.float64)
+        self.size = (height, width)
+
+    def __call__(self, ref_from_source: np.ndarray) -> float:
+        height, width = self.size
+        moved = ref_from_source[:3, :3] @ self.points + ref_from_source[:3, 3:4]
+        z = np.maximum(moved[2], 1e-6)
+        image = self.k @ moved
+        x, y = image[0] / z, image[1] / z
+        inside = (moved[2] > 0) & (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
+        if inside.mean() < MIN_INSIDE_SHARE:
+            return np.inf
+        sampled = cv2.remap(
+            self.reference,
+            x.reshape(self.size).astype(np.float32),
+            y.reshape(self.size).astype(np.float32),
+            cv2.INTER_LINEAR,
+        ).ravel()
+        return float(np.abs(sampled[inside] - self.source[inside]).mean())
+
+
+def refine_rotation(cost: PhotometricCost, ref_from_source: np.ndarray) -> np.ndarray:
+    """The rotation vector (radians) that :func:`turned` applies to ``ref_from_source`` [4, 4] for
+    the lowest ``cost`` the pattern search finds (zero where none is lower than the given pose's)."""
+    vector, best = np.zeros(3), cost(ref_from_source)
+    limit = np.radians(MAX_CORRECTION_DEG)
+    for step in np.radians(STEPS_DEG):
+        improved = True
+        while improved:
+            improved = False
+            for axis in range(3):
+                for sign in (1.0, -1.0):
+                    candidate = vector.copy()
+                    candidate[axis] += sign * step
+                    if np.linalg.norm(candidate) > limit:
+                        continue
+                    value = cost(turned(ref_from_source, candidate))
+                    if value < best:
+                        vector, best, improved = candidate, value, True
+    return vector
+
+
+def refined_poses(
+    source_view: np.ndarray,
+    reference_views: list[np.ndarray],
+    intrinsics: np.ndarray,
+    ref_from_source: np.ndarray,
+    depth: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every reference's pose with its rotation refined, and each correction's angle.
+
+    Args:
+        source_view: [3, H, W] in [0, 1]; reference_views: N of the same, at the same size.
+        intrinsics: [N+1, 3, 3] pixels at H x W, source first.
+        ref_from_source: [N, 4, 4] rigid, in the depth's unit.
+        depth: [H, W] the first pass's depth of the source.
+    Returns:
+        ref_from_source [N, 4, 4] refined, and the corrections [N] in degrees.
+    """
+    source = grey_view(source_view)
+    poses, angles = [], []
+    for index, view in enumerate(reference_views):
+        cost = PhotometricCost(source, grey_view(view), intrinsics[0], intrinsics[index + 1], depth)
+        vector = refine_rotation(cost, ref_from_source[index])
+        poses.append(turned(ref_from_source[index], vector))
+        angles.append(float(np.degrees(np.linalg.norm(vector))))
+    return np.stack(poses), np.array(angles)

@@ -1,0 +1,115 @@
+"""Each reference's rotation refined through the source's depth (``refine_rotations``): the search
+recovers a known rotation error with exact depth, and the engine's second pass gives better
+depth from poses off by a degree, says by how much it turned each reference, and refuses a model
+without references."""
+
+import cv2
+import numpy as np
+import pytest
+
+from model_export.data.pose_noise import perturb_references
+from mvs2d_contract import InputError, invert_rigid, scale_intrinsics
+from mvs2d_contract.rotation_refinement import (
+    MAX_CORRECTION_DEG,
+    refined_poses,
+    rotation_matrix,
+    turned,
+)
+from service.engine import DepthEngine, DepthQuery, EngineOptions
+from service.settings import BUNDLED_MODEL
+
+from fixtures import example_views
+
+SIZE = (240, 320)
+
+
+def network_view(image: np.ndarray) -> np.ndarray:
+    return cv2.resize(image, SIZE[::-1], interpolation=cv2.INTER_AREA).transpose(2, 0, 1) / 255.0
+
+
+def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    cosine = (np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2
+    return float(np.degrees(np.arccos(np.clip(cosine, -1, 1))))
+
+
+def test_exact_depth_recovers_a_rotation_error() -> None:
+    """The sample room's true depth of view 0 and its views 1 and 2, each reference turned by 1
+    degree about a different axis: the refined rotations are within 0.2 degree of the truth,
+    and the true poses stay within 0.2 degree of themselves."""
+    f = example_views((0, 1, 2))
+    depth = cv2.resize(f["depth"], SIZE[::-1], interpolation=cv2.INTER_NEAREST)
+    depth[depth <= 0] = 100.0  # no ground truth: far away (few such pixels)
+    k = scale_intrinsics(f["K"], (480, 640), SIZE)
+    world_to_camera = invert_rigid(f["poses"])
+    truth = np.stack([world_to_camera[v] @ f["poses"][0] for v in (1, 2)])
+    axes = np.array([[0.3, 1.0, 0.2], [1.0, -0.4, 0.5]])
+    errors = np.radians(1.0) * axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    noisy = np.stack([turned(t, e) for t, e in zip(truth, errors, strict=True)])
+    views = [network_view(image) for image in f["images"]]
+    args = (views[0], views[1:], np.stack([k] * 3))
+    refined, angles = refined_poses(*args, noisy, depth)
+    assert max(angle_deg(r, t) for r, t in zip(refined, truth, strict=True)) < 0.2
+    assert np.all(angles > 0.8) and np.all(angles <= MAX_CORRECTION_DEG)
+    kept, kept_angles = refined_poses(*args, truth, depth)
+    assert np.all(kept_angles < 0.2)
+    assert max(angle_deg(r, t) for r, t in zip(kept, truth, strict=True)) < 0.2
+
+
+def test_a_turn_keeps_the_camera_centre() -> None:
+    pose = np.eye(4)
+    pose[:3, :3] = rotation_matrix([0.1, -0.2, 0.3])
+    pose[:3, 3] = [0.5, -0.1, 0.2]
+    moved = turned(pose, np.array([0.01, 0.02, -0.015]))
+    centre = lambda t: -t[:3, :3].T @ t[:3, 3]  # noqa: E731
+    np.testing.assert_allclose(centre(moved), centre(pose), atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def bundled() -> DepthEngine:
+    return DepthEngine(BUNDLED_MODEL, EngineOptions(intra_op_threads=2, provider="cpu"))
+
+
+def test_the_second_pass_mends_poses_off_by_a_degree(bundled: DepthEngine) -> None:
+    """The bundled model on the sample room, its references perturbed by 1 degree and 2 cm (as
+    ``mvs2d-eval --pose-noise 1,0.02`` does, six seeds): refining lowers AbsRel against the true
+    depth for every seed and its mean by over a fifth (measured: 0.121 -> 0.084), and reports
+    each reference's turn."""
+    f = example_views((0, 1, 2))
+    world_to_camera = invert_rigid(f["poses"])
+    gt = f["depth"]
+    valid = (gt > 0.3) & (gt < 10.1)
+    plain, refined = [], []
+    for seed in range(6):
+        noisy = perturb_references(world_to_camera, 1.0, 0.02, np.random.default_rng(seed))
+        for refine, scores in ((False, plain), (True, refined)):
+            query = DepthQuery(
+                f["images"][0],
+                list(f["images"][1:]),
+                f["K"],
+                noisy,
+                "world_to_camera",
+                refine_rotations=refine,
+            )
+            maps = bundled.estimate(query)
+            scores.append(np.mean(np.abs(maps.depth[valid] - gt[valid]) / gt[valid]))
+            corrections = maps.rotation_corrections_deg
+            assert (corrections is None) == (not refine)
+        assert len(corrections) == 2 and all(0 <= a <= MAX_CORRECTION_DEG for a in corrections)
+        assert maps.timings["refine"] > 0 and "first_inference" not in maps.timings
+    assert all(r < p for r, p in zip(refined, plain, strict=True)), (plain, refined)
+    assert np.mean(refined) < 0.8 * np.mean(plain), (plain, refined)
+
+
+def test_a_model_without_references_refuses_to_refine(exported_models) -> None:
+    engine = DepthEngine(exported_models("mono"), EngineOptions(intra_op_threads=2))
+    f = example_views((0,))
+    query = DepthQuery(
+        f["images"][0],
+        [],
+        f["K"],
+        invert_rigid(f["poses"]),
+        "world_to_camera",
+        refine_rotations=True,
+    )
+    with pytest.raises(InputError, match="refine_rotations: this model takes no references"):
+        engine.estimate(query)
