@@ -1,4 +1,4 @@
-"""The contract between training and serving (numpy only): geometry and the ONNX model format.
+"""The contract between training and serving (no torch: numpy, OpenCV, onnx): geometry and the ONNX model format.
 
 Conventions (see docs/geometry.md):
 - pixels: u right, v down, origin at the centre of the top-left pixel;
