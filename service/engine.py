@@ -354,15 +354,7 @@ class DepthEngine:
         warnings = principal_point_warnings(k, image_sizes)
         if self.multi_view:
             relative = ref_from_source(world_to_camera)
-            feed |= sampling_feed(
-                self.metadata.attention_layers,
-                self.metadata.attention_strides,
-                self.metadata.hypotheses,
-                self.metadata.sampling_offsets,
-                np.stack(k_resized)[None],
-                relative[None],
-                size,
-            )
+            feed |= self._sampling_feed(np.stack(k_resized), relative, size)
             warnings += self._reference_warnings(feed, relative, depth_scale)
         cameras = (
             Cameras(views_kept, np.stack(k_resized), relative) if query.refine_rotations else None
@@ -396,20 +388,29 @@ class DepthEngine:
             cameras.ref_from_source,
             outputs["depth"],
         )
-        meta = self.metadata
-        feed = {"source": item.feed["source"]} | sampling_feed(
-            meta.attention_layers,
-            meta.attention_strides,
-            meta.hypotheses,
-            meta.sampling_offsets,
-            cameras.intrinsics[None],
-            poses[None],
-            item.working_resolution,
+        feed = {"source": item.feed["source"]} | self._sampling_feed(
+            cameras.intrinsics, poses, item.working_resolution
         )
         timings = dict(item.timings, refine=time.perf_counter() - started)
         timings["first_inference"] = timings.pop("inference")
         return replace(
             item, feed=feed, cameras=None, timings=timings, rotation_corrections_deg=angles.tolist()
+        )
+
+    def _sampling_feed(
+        self, intrinsics: np.ndarray, relative: np.ndarray, size: tuple[int, int]
+    ) -> dict[str, np.ndarray]:
+        """The head's grids and masks for one request: ``intrinsics`` [N+1, 3, 3] at ``size``,
+        ``relative`` [N, 4, 4] ref_from_source in model units."""
+        meta = self.metadata
+        return sampling_feed(
+            meta.attention_layers,
+            meta.attention_strides,
+            meta.hypotheses,
+            meta.sampling_offsets,
+            intrinsics[None],
+            relative[None],
+            size,
         )
 
     def _reference_warnings(
