@@ -1,11 +1,12 @@
 """Whether each reference can help, read from the epipolar sampling the network is given.
 
 A reference that sees none of the source, or whose epipolar lines are too short to tell the
-depth hypotheses apart (no baseline: the camera only turned), adds nothing to the depth, and
-the network averages it with the others all the same, which makes the depth worse (the sample
-room at 288x384: AbsRel 0.050 with one good reference, 0.065 with a useless one beside it,
-0.72-0.79 with a useless one alone). The request still runs as sent; its answer says so in
-``warnings``, so that the caller can leave such a reference out.
+depth hypotheses apart (no baseline: the camera only turned), adds nothing to the depth, and the
+network averages it with the others all the same, which makes the depth worse (the sample room
+at 288x384, bundled v2.1 on openvino/bf16, 2-core AMD EPYC with AVX512-BF16: AbsRel 0.050 with
+one good reference, 0.065 with a useless one beside it, 0.72-0.79 with a useless one alone). The
+request still runs as sent; its answer says so in ``warnings``, so that the caller can leave
+such a reference out.
 
 Both are read from the finest attention stage's grid and outside mask
 (``mvs2d_contract.sampling``): what the network itself sees, at the working resolution.
