@@ -145,17 +145,20 @@ def onnx_predictor(
 
 def rotation_refining(predict: Predictor) -> Predictor:
     """``predict`` run twice, each reference's rotation refined in between through the first
-    pass's depth, as the service does with ``refine_rotations``."""
+    pass's depth, as the service does with ``refine_rotations`` (once where none is turned)."""
 
     def refined(source, references, intrinsics, ref_from_source) -> torch.Tensor:
-        depth = predict(source, references, intrinsics, ref_from_source)[0, 0].float().numpy()
-        poses, _ = refined_poses(
+        first = predict(source, references, intrinsics, ref_from_source)
+        depth = first[0, 0].float().numpy()
+        poses, angles = refined_poses(
             source[0].numpy(),
             list(references[0].numpy()),
             intrinsics[0].double().numpy(),
             ref_from_source[0].double().numpy(),
             depth,
         )
+        if not np.any(angles > 0):
+            return first
         return predict(source, references, intrinsics, torch.from_numpy(poses).float()[None])
 
     return refined

@@ -11,15 +11,19 @@ from pathlib import Path
 from tqdm import tqdm
 
 from mvs2d_batch.plan import plan
-from mvs2d_batch.run import run
+from mvs2d_batch.run import RequestOptions, run
+from mvs2d_client.cli import request_options
 from mvs2d_client.scale import parse_unit_scale
 from mvs2d_client.scene import AXES, POSE_CONVENTIONS
 from mvs2d_contract.runtime import PRECISIONS, PROVIDERS
+from service.preprocess import check_working_resolution
 from service.settings import BUNDLED_MODEL
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mvs2d-batch", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="mvs2d-batch", description=__doc__.split("\n")[0], parents=[request_options()]
+    )
     parser.add_argument(
         "folders", nargs="+", type=Path, help="ScanNet-style folders or COLMAP text models"
     )
@@ -50,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.working_resolution is not None:
+            check_working_resolution(args.working_resolution)
         todo = plan(
             args.folders,
             args.out,
@@ -84,6 +90,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.provider,
                 args.precision,
                 args.min_confidence,
+                RequestOptions(args.working_resolution, args.refine_rotations),
             ):
                 first = first or time.perf_counter()
                 engine_seconds += result["seconds"]

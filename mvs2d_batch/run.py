@@ -30,6 +30,16 @@ PIPELINE_DEPTH = 2
 """Frames decoded ahead of the engine, and finished frames waiting to be written, at most."""
 
 
+@dataclass(frozen=True)
+class RequestOptions:
+    """What every frame asks of the engine besides its views: ``mvs2d-client scan``'s
+    --working-resolution and --refine-rotations."""
+
+    working_resolution: tuple[int, int] | None = None
+    """(H, W) multiples of 32; None: the model's default."""
+    refine_rotations: bool = False
+
+
 @dataclass
 class FrameJob:
     """One plan row made ready for the engine: its query, its frame and where it goes."""
@@ -42,9 +52,9 @@ class FrameJob:
     """What decoding said of the images (each line names its file)."""
 
 
-def read_frame(row: dict) -> FrameJob:
-    """Decode a plan row's views (source first) into an engine query; a bad image raises an
-    ``InputError`` that names its file."""
+def read_frame(row: dict, options: RequestOptions) -> FrameJob:
+    """Decode a plan row's views (source first) into an engine query asking ``options``; a bad
+    image raises an ``InputError`` that names its file."""
     views = json.loads(row["views"])
     paths = views["images"]
     images, warnings = [], []
@@ -63,6 +73,8 @@ def read_frame(row: dict) -> FrameJob:
         row["pose_convention"],
         row["axes"],
         unit_scale,
+        options.working_resolution,
+        options.refine_rotations,
     )
     frame = Frame(row["name"], Path(paths[0]), intrinsics[0], poses[0])
     return FrameJob(query, frame, Path(row["out"]), unit_scale, warnings)
@@ -84,21 +96,30 @@ class DepthActor:
     :data:`PIPELINE_DEPTH` frames wait on either side, so memory stays that of a few frames."""
 
     def __init__(
-        self, model: str, threads: int, provider: str, precision: str, min_confidence: float
+        self,
+        model: str,
+        threads: int,
+        provider: str,
+        precision: str,
+        min_confidence: float,
+        request: RequestOptions,
     ) -> None:
         options = EngineOptions(intra_op_threads=threads, provider=provider, precision=precision)
         self.engine = DepthEngine(Path(model), options)
-        self.min_confidence = min_confidence
+        self.min_confidence, self.request = min_confidence, request
         self.reader = ThreadPoolExecutor(1, thread_name_prefix="read")
         self.writer = ThreadPoolExecutor(1, thread_name_prefix="write")
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, list]:
         rows = list(_rows(batch))
-        reads = deque(self.reader.submit(read_frame, row) for row in rows[:PIPELINE_DEPTH])
+        reads = deque(
+            self.reader.submit(read_frame, row, self.request) for row in rows[:PIPELINE_DEPTH]
+        )
         answers: list[tuple[str | Future, str, float]] = []
         for index in range(len(rows)):
             if index + PIPELINE_DEPTH < len(rows):
-                reads.append(self.reader.submit(read_frame, rows[index + PIPELINE_DEPTH]))
+                upcoming = rows[index + PIPELINE_DEPTH]
+                reads.append(self.reader.submit(read_frame, upcoming, self.request))
             if index >= PIPELINE_DEPTH and isinstance(answers[-PIPELINE_DEPTH][0], Future):
                 answers[-PIPELINE_DEPTH][0].exception()  # waits: few maps wait to be written
             answers.append(self._estimate(reads.popleft()))
@@ -153,6 +174,7 @@ def run(
     provider: str,
     precision: str,
     min_confidence: float,
+    request: RequestOptions,
 ) -> Iterator[dict]:
     """Each frame's result row as the pool finishes it (Ray must be initialised)."""
     import ray.data
@@ -167,6 +189,7 @@ def run(
             "provider": provider,
             "precision": precision,
             "min_confidence": min_confidence,
+            "request": request,
         },
         batch_size=FRAMES_PER_BLOCK,
         concurrency=replicas,

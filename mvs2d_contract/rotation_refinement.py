@@ -8,6 +8,11 @@ warped into the source through that depth, looks most like the source (the mean 
 difference of blurred grey levels over the pixels that land inside it); the network then runs
 again with those rotations. The translations are kept as given.
 
+A correction that lowers its reference's cost by less than :data:`MIN_COST_DROP` is not made:
+with right poses the first pass's own depth errors still pull the search a few tenths of a
+degree away, and such a turn costs more depth accuracy than it mends. Where no reference is
+turned, the second pass is not needed.
+
 The search is a pattern search: steps of :data:`STEPS_DEG` along each axis of a rotation vector,
 within :data:`MAX_CORRECTION_DEG` of the given rotation.
 """
@@ -21,6 +26,11 @@ BLUR_SIGMA_PX = 1.0
 """Gaussian blur of both grey images, in pixels of the working resolution."""
 MIN_INSIDE_SHARE = 0.1
 """A rotation under which less of the source than this lands inside the reference is refused."""
+MIN_COST_DROP = 0.03
+"""The least share of its cost a reference's correction must remove to be made. Chosen on 48
+validation scenes at 288x384 and 480x640 (2%, 3%, 5% and 10% tried): a search from poses off by
+1 degree / 2 cm removes a median 13-15% of a reference's cost (a tenth of them under 3.3%), one from
+right poses a median 0.3-0.6% (a tenth over 3.1-4.9%)."""
 GREY_WEIGHTS = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 
@@ -87,8 +97,10 @@ class PhotometricCost:
 
 def refine_rotation(cost: PhotometricCost, ref_from_source: np.ndarray) -> np.ndarray:
     """The rotation vector (radians) that :func:`turned` applies to ``ref_from_source`` [4, 4] for
-    the lowest ``cost`` the pattern search finds (zero where none is lower than the given pose's)."""
-    vector, best = np.zeros(3), cost(ref_from_source)
+    the lowest ``cost`` the pattern search finds; zero where that is not at least
+    :data:`MIN_COST_DROP` of the given pose's cost lower."""
+    given = cost(ref_from_source)
+    vector, best = np.zeros(3), given
     limit = np.radians(MAX_CORRECTION_DEG)
     for step in np.radians(STEPS_DEG):
         improved = True
@@ -103,7 +115,7 @@ def refine_rotation(cost: PhotometricCost, ref_from_source: np.ndarray) -> np.nd
                     value = cost(turned(ref_from_source, candidate))
                     if value < best:
                         vector, best, improved = candidate, value, True
-    return vector
+    return vector if best <= (1 - MIN_COST_DROP) * given else np.zeros(3)
 
 
 def refined_poses(

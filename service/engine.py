@@ -136,8 +136,8 @@ class DepthQuery:
     aspect ratio."""
     refine_rotations: bool = False
     """Run twice: the references' rotations refined through the first pass's depth
-    (``mvs2d_contract.rotation_refinement``). For poses off by about a degree; it makes the depth
-    of correct poses worse."""
+    (``mvs2d_contract.rotation_refinement``). For poses off by about a degree; once where no
+    correction is worth making."""
 
 
 @dataclass(frozen=True)
@@ -374,9 +374,13 @@ class DepthEngine:
             cameras=cameras,
         )
 
-    def second_pass(self, item: PreparedInput, outputs: dict[str, np.ndarray]) -> PreparedInput:
-        """``item`` again with each reference's rotation refined through the depth of its first
-        pass (``outputs``), for :meth:`infer`; the references' keys are those of the first."""
+    def second_pass(
+        self, item: PreparedInput, outputs: dict[str, np.ndarray]
+    ) -> tuple[PreparedInput, bool]:
+        """``item`` with each reference's rotation refined through the depth of its first pass
+        (``outputs``), and whether it must go through :meth:`infer` again: not where no
+        reference was turned, for then the first pass's outputs stand. A second pass uses the
+        first one's reference keys."""
         started = time.perf_counter()
         cameras = item.cameras
         if cameras is None:
@@ -388,14 +392,19 @@ class DepthEngine:
             cameras.ref_from_source,
             outputs["depth"],
         )
-        feed = {"source": item.feed["source"]} | self._sampling_feed(
-            cameras.intrinsics, poses, item.working_resolution
-        )
+        again = bool(np.any(angles > 0))
+        feed = item.feed
+        if again:
+            feed = {"source": feed["source"]} | self._sampling_feed(
+                cameras.intrinsics, poses, item.working_resolution
+            )
         timings = dict(item.timings, refine=time.perf_counter() - started)
-        timings["first_inference"] = timings.pop("inference")
-        return replace(
+        if again:
+            timings["first_inference"] = timings.pop("inference")
+        refined = replace(
             item, feed=feed, cameras=None, timings=timings, rotation_corrections_deg=angles.tolist()
         )
+        return refined, again
 
     def _sampling_feed(
         self, intrinsics: np.ndarray, relative: np.ndarray, size: tuple[int, int]
@@ -504,12 +513,14 @@ class DepthEngine:
 
     def estimate(self, query: DepthQuery) -> DepthMaps:
         """Depth of one request: :meth:`prepare`, :meth:`infer` (again after
-        :meth:`second_pass` where the query refines rotations), :meth:`finish`."""
+        :meth:`second_pass` where the query refines rotations and a reference turned),
+        :meth:`finish`."""
         item = self.prepare(query)
         outputs = self.infer([item])[0]
         if item.cameras is not None:
-            item = self.second_pass(item, outputs)
-            outputs = self.infer([item])[0]
+            item, again = self.second_pass(item, outputs)
+            if again:
+                outputs = self.infer([item])[0]
         return self.finish(item, outputs)
 
 

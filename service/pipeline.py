@@ -64,8 +64,9 @@ async def estimate(
     item.timings["decode"] = time.perf_counter() - started - prepared
     outputs = await _infer(state, request, item)
     if outputs is not None and item.cameras is not None:
-        item = await run_in_threadpool(engine.second_pass, item, outputs)
-        outputs = await _infer(state, request, item)
+        item, again = await run_in_threadpool(engine.second_pass, item, outputs)
+        if again:
+            outputs = await _infer(state, request, item)
     if outputs is None:
         return None
     encode_started = time.perf_counter()

@@ -43,11 +43,12 @@ class DepthOptions(BaseModel):
     refine_rotations: bool = Field(
         False,
         description="Run twice, each reference's rotation refined in between by aligning it "
-        "with the source through the first pass's depth (translations kept). For poses off by "
-        "about a degree (SLAM, phone AR): on the synthetic test split at 288x384 it takes "
-        "AbsRel under 1 degree / 2 cm of error from 0.183 to 0.159, but that of correct poses "
-        "from 0.124 to 0.145, and at 192x256 it does not pay. The answer gives each "
-        "correction's angle.",
+        "with the source through the first pass's depth (translations kept; a correction only "
+        "where it removes 3% of the photometric difference, and no second pass where none "
+        "does). For poses off by about a degree (SLAM, phone AR): on the synthetic test split "
+        "at 288x384 it takes AbsRel under 1 degree / 2 cm of error from 0.183 to 0.160, and "
+        "that of correct poses from 0.124 to 0.134; at 192x256 it does not pay. The answer "
+        "gives each correction's angle.",
     )
     format: OutputFormat | None = Field(
         None, description="Answer format (also as ?format= or via Accept): npz, json or png."

@@ -10,6 +10,7 @@ import numpy as np
 from live_server import running_server
 
 from mvs2d_client.cli import main as client_main
+from service.engine import DepthEngine, EngineOptions
 
 from fixtures import EXAMPLE
 
@@ -66,6 +67,33 @@ def test_batch_refuses_what_does_not_fit(tmp_path: Path, exported_models) -> Non
     command = [sys.executable, "-m", "mvs2d_batch.cli", str(folder), "--out", str(tmp_path / "o")]
     done = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2 and "give --pose-convention" in done.stderr
+    command += ["--pose-convention", "camera_to_world", "--working-resolution", "100x128"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    assert "working_resolution: height 100 must be a multiple of 32" in done.stderr
+
+
+def test_the_actor_asks_what_the_options_say(tmp_path: Path, exported_models) -> None:
+    """--working-resolution and --refine-rotations reach every frame's query: the actor's depth
+    is the engine's for the same request, not the default one's."""
+    from mvs2d_batch.plan import plan
+    from mvs2d_batch.run import DepthActor, RequestOptions, read_frame
+
+    model = str(exported_models("scannet"))
+    options = RequestOptions((64, 96), refine_rotations=True)
+    actor = DepthActor(model, 2, "cpu", "fp32", 0.0, options)
+    rows = plan(
+        [small_folder(tmp_path / "room")], tmp_path / "out", "camera_to_world", None, None, 2
+    ).rows
+    answer = actor({key: np.array([rows[0][key]], dtype=object) for key in rows[0]})
+    assert answer["error"] == [""]
+    written = np.load(tmp_path / "out" / f"{FRAMES[0]}_depth.npy")
+    job = read_frame(rows[0], options)
+    assert job.query.working_resolution == (64, 96) and job.query.refine_rotations
+    engine = DepthEngine(Path(model), EngineOptions(intra_op_threads=2, provider="cpu"))
+    np.testing.assert_allclose(written, engine.estimate(job.query).depth, atol=1e-5)
+    default = engine.estimate(read_frame(rows[0], RequestOptions()).query).depth
+    assert np.abs(written - default).max() > 1e-3
 
 
 def test_the_actor_names_what_fails_and_writes_the_rest(tmp_path: Path, exported_models) -> None:
@@ -73,9 +101,9 @@ def test_the_actor_names_what_fails_and_writes_the_rest(tmp_path: Path, exported
     naming the file; a frame whose files cannot be written (a folder in the way) fails alone
     while the others are written by the actor's threads."""
     from mvs2d_batch.plan import plan
-    from mvs2d_batch.run import DepthActor
+    from mvs2d_batch.run import DepthActor, RequestOptions
 
-    actor = DepthActor(str(exported_models("scannet")), 2, "cpu", "fp32", 0.0)
+    actor = DepthActor(str(exported_models("scannet")), 2, "cpu", "fp32", 0.0, RequestOptions())
     folder = small_folder(tmp_path / "room")
 
     def block(out: Path) -> dict[str, list]:

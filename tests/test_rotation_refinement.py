@@ -1,7 +1,7 @@
 """Each reference's rotation refined through the source's depth (``refine_rotations``): the search
-recovers a known rotation error with exact depth, and the engine's second pass gives better
-depth from poses off by a degree, says by how much it turned each reference, and refuses a model
-without references."""
+recovers a known rotation error with exact depth and leaves right poses alone, and the engine's
+second pass gives better depth from poses off by a degree, says by how much it turned each
+reference, is skipped where no reference turns, and refuses a model without references."""
 
 import cv2
 import numpy as np
@@ -11,6 +11,7 @@ from model_export.data.pose_noise import perturb_references
 from mvs2d_contract import InputError, invert_rigid, scale_intrinsics
 from mvs2d_contract.rotation_refinement import (
     MAX_CORRECTION_DEG,
+    refine_rotation,
     refined_poses,
     rotation_matrix,
     turned,
@@ -35,7 +36,7 @@ def angle_deg(a: np.ndarray, b: np.ndarray) -> float:
 def test_exact_depth_recovers_a_rotation_error() -> None:
     """The sample room's true depth of view 0 and its views 1 and 2, each reference turned by 1
     degree about a different axis: the refined rotations are within 0.2 degree of the truth,
-    and the true poses stay within 0.2 degree of themselves."""
+    and the true poses are not turned at all (no turn removes 5% of their cost)."""
     f = example_views((0, 1, 2))
     depth = cv2.resize(f["depth"], SIZE[::-1], interpolation=cv2.INTER_NEAREST)
     depth[depth <= 0] = 100.0  # no ground truth: far away (few such pixels)
@@ -51,8 +52,24 @@ def test_exact_depth_recovers_a_rotation_error() -> None:
     assert max(angle_deg(r, t) for r, t in zip(refined, truth, strict=True)) < 0.2
     assert np.all(angles > 0.8) and np.all(angles <= MAX_CORRECTION_DEG)
     kept, kept_angles = refined_poses(*args, truth, depth)
-    assert np.all(kept_angles < 0.2)
-    assert max(angle_deg(r, t) for r, t in zip(kept, truth, strict=True)) < 0.2
+    assert np.all(kept_angles == 0)
+    np.testing.assert_allclose(kept, truth, atol=1e-12)
+
+
+def test_no_turn_that_removes_too_little_of_the_cost() -> None:
+    """A cost whose minimum lies half a degree away and 2% under the given pose's cost leaves the
+    pose as given; one 10% under it, the search goes there."""
+    target = np.radians(0.5) * np.array([0.0, 1.0, 0.0])
+
+    def bowl(share: float):
+        """1 at ``target``, ``1 / (1 - share)`` at the given pose (the identity)."""
+        steepness = share / (1 - share) / float(target @ target)
+        return lambda pose: (
+            1 + steepness * float(np.sum((cv2.Rodrigues(pose[:3, :3])[0].ravel() - target) ** 2))
+        )
+
+    assert np.all(refine_rotation(bowl(0.02), np.eye(4)) == 0)
+    np.testing.assert_allclose(refine_rotation(bowl(0.10), np.eye(4)), target, atol=1e-9)
 
 
 def test_a_turn_keeps_the_camera_centre() -> None:
@@ -98,6 +115,19 @@ def test_the_second_pass_mends_poses_off_by_a_degree(bundled: DepthEngine) -> No
         assert maps.timings["refine"] > 0 and "first_inference" not in maps.timings
     assert all(r < p for r, p in zip(refined, plain, strict=True)), (plain, refined)
     assert np.mean(refined) < 0.8 * np.mean(plain), (plain, refined)
+
+
+def test_right_poses_run_once_and_keep_their_depth(bundled: DepthEngine) -> None:
+    """With the sample room's true poses no reference is turned (measured for four choices of
+    source), so the second pass is skipped: the depth is the plain request's, bit for bit, and
+    ``inference`` is one pass's."""
+    f = example_views((0, 1, 2))
+    args = (f["images"][0], list(f["images"][1:]), f["K"], invert_rigid(f["poses"]))
+    plain = bundled.estimate(DepthQuery(*args, "world_to_camera"))
+    refined = bundled.estimate(DepthQuery(*args, "world_to_camera", refine_rotations=True))
+    assert refined.rotation_corrections_deg == [0.0, 0.0]
+    np.testing.assert_array_equal(refined.depth, plain.depth)
+    assert refined.timings["refine"] > 0 and "first_inference" not in refined.timings
 
 
 def test_a_model_without_references_refuses_to_refine(exported_models) -> None:

@@ -164,8 +164,8 @@ def test_a_reference_with_alpha_says_so_every_time(server) -> None:
 
 
 def test_refined_rotations_are_reported(server) -> None:
-    """``refine_rotations`` runs the second pass and says how far each reference was turned, in
-    JSON and in a binary answer's header; without it neither appears."""
+    """``refine_rotations`` says how far each reference was turned (zero where no turn was worth
+    a second pass), in JSON and in a binary answer's header; without it neither appears."""
     url, _ = server
     meta = metadata(working_resolution=[96, 128], refine_rotations=True)
     body = httpx.post(f"{url}/depth", **multipart(jpeg_bytes(), meta), timeout=60).json()

@@ -116,9 +116,9 @@ def _working_resolution_option(text: str) -> tuple[int, int]:
     return int(height), int(width)
 
 
-def _request_options() -> argparse.ArgumentParser:
-    """What ``depth`` and ``scan`` ask of every request: --working-resolution and
-    --refine-rotations."""
+def request_options() -> argparse.ArgumentParser:
+    """What ``depth`` and ``scan`` (and ``mvs2d-batch``) ask of every request:
+    --working-resolution and --refine-rotations."""
     options = argparse.ArgumentParser(add_help=False)
     options.add_argument(
         "--working-resolution",
@@ -130,8 +130,8 @@ def _request_options() -> argparse.ArgumentParser:
     options.add_argument(
         "--refine-rotations",
         action="store_true",
-        help="for poses off by about a degree (SLAM, phone AR): the server refines each "
-        "reference's rotation and runs twice; it makes the depth of correct poses worse",
+        help="for poses off by about a degree (SLAM, phone AR): each reference's rotation is "
+        "refined through a first pass's depth and the network runs again where one turned",
     )
     return options
 
@@ -166,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     commands = parser.add_subparsers(dest="command", required=True)
     connection = _connection_options(with_defaults=False)
-    request = _request_options()
+    request = request_options()
 
     one = commands.add_parser(
         "depth", help="depth of one source image", parents=[connection, request]

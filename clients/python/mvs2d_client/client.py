@@ -211,7 +211,7 @@ class Client:
     ) -> DepthResult:
         """Depth of ``source`` from ``references``; see the README for the conventions.
         ``refine_rotations``: for poses off by about a degree (the server refines each
-        reference's rotation and runs twice; it makes the depth of correct poses worse)."""
+        reference's rotation and runs again where one turned)."""
         request = build_depth_request(
             source,
             references,
