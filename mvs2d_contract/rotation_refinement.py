@@ -17,6 +17,8 @@ The search is a pattern search: steps of :data:`STEPS_DEG` along each axis of a 
 within :data:`MAX_CORRECTION_DEG` of the given rotation.
 """
 
+from collections.abc import Callable
+
 import cv2
 import numpy as np
 
@@ -95,9 +97,11 @@ class PhotometricCost:
         return float(np.abs(sampled[inside] - self.source[inside]).mean())
 
 
-def refine_rotation(cost: PhotometricCost, ref_from_source: np.ndarray) -> np.ndarray:
+def refine_rotation(
+    cost: Callable[[np.ndarray], float], ref_from_source: np.ndarray
+) -> np.ndarray:
     """The rotation vector (radians) that :func:`turned` applies to ``ref_from_source`` [4, 4] for
-    the lowest ``cost`` the pattern search finds; zero where that is not at least
+    the lowest ``cost`` of a pose (a :class:`PhotometricCost`) the pattern search finds; zero where that is not at least
     :data:`MIN_COST_DROP` of the given pose's cost lower."""
     given = cost(ref_from_source)
     vector, best = np.zeros(3), given
