@@ -97,9 +97,7 @@ class PhotometricCost:
         return float(np.abs(sampled[inside] - self.source[inside]).mean())
 
 
-def refine_rotation(
-    cost: Callable[[np.ndarray], float], ref_from_source: np.ndarray
-) -> np.ndarray:
+def refine_rotation(cost: Callable[[np.ndarray], float], ref_from_source: np.ndarray) -> np.ndarray:
     """The rotation vector (radians) that :func:`turned` applies to ``ref_from_source`` [4, 4] for
     the lowest ``cost`` of a pose (a :class:`PhotometricCost`) the pattern search finds; zero where that is not at least
     :data:`MIN_COST_DROP` of the given pose's cost lower."""
