@@ -30,7 +30,7 @@ from model_export.data.sequences import render_sequence  # noqa: E402
 from model_export.data.synthetic import TEST_SEED_BASE  # noqa: E402
 from model_export.validation import cpu_model  # noqa: E402
 from mvs2d_batch.plan import plan  # noqa: E402
-from mvs2d_batch.run import read_frame, write_frame  # noqa: E402
+from mvs2d_batch.run import RequestOptions, read_frame, write_frame  # noqa: E402
 from service.engine import DepthEngine, EngineOptions  # noqa: E402
 from service.settings import BUNDLED_MODEL  # noqa: E402
 
@@ -42,7 +42,7 @@ def loop(folders: list[Path], out: Path) -> float:
     engine = DepthEngine(BUNDLED_MODEL, EngineOptions(intra_op_threads=2))
     started = time.perf_counter()
     for row in todo.rows:
-        job = read_frame(row)
+        job = read_frame(row, RequestOptions())
         write_frame(job, engine.estimate(job.query), 0.0)
     return time.perf_counter() - started
 
