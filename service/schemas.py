@@ -42,11 +42,11 @@ class DepthOptions(BaseModel):
     )
     refine_rotations: bool = Field(
         False,
-        description="Run twice, each reference's rotation refined in between by aligning it "
-        "with the source through the first pass's depth (translations kept; a correction only "
-        "where it removes 3% of the photometric difference, and no second pass where none "
-        "does). For poses off by about a degree (SLAM, phone AR): on the synthetic test split "
-        "at 288x384 it takes AbsRel under 1 degree / 2 cm of error from 0.183 to 0.160, and "
+        description="Refine each reference's rotation by aligning it with the source through "
+        "the first pass's depth, then run again (translations kept; a correction only where it "
+        "removes 3% of the photometric difference, and no second pass where none does). For "
+        "poses off by about a degree (SLAM, phone AR): on the synthetic test split at 288x384 "
+        "it takes AbsRel under 1 degree / 2 cm of error from 0.183 to 0.160, and "
         "that of correct poses from 0.124 to 0.134; at 192x256 it does not pay. The answer "
         "gives each correction's angle.",
     )
@@ -98,8 +98,8 @@ class DepthJSONResponse(BaseModel):
     timings_ms: dict[str, float] = Field(
         description="milliseconds per stage: decode, preprocess (which includes decoding the "
         "references whose keys were not cached), geometry, queue, reference_keys (the keys of "
-        "references not in the cache, for the whole batch), inference (both passes with "
-        "refine_rotations), refine (the rotations' search), postprocess, encode"
+        "references not in the cache, for the whole batch), inference (both passes where "
+        "refine_rotations ran a second), refine (the rotations' search), postprocess, encode"
     )
     warnings: list[str] = Field(
         description="anything the service changed or ignored in the request, each view whose "
