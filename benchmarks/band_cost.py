@@ -20,7 +20,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent
 sys.path[:0] = [str(ROOT.parent), str(ROOT)]
 
-from execution_paths import CHECKPOINT, FLOAT_PATHS, REFERENCES, cpu_line, median_estimate  # noqa: E402
+from execution_paths import CHECKPOINT, FLOAT_PATHS, REFERENCES, cpu_line, median_estimates  # noqa: E402
 
 from model_export.checkpoint import load_shared_tensors  # noqa: E402
 from model_export.config import get_config  # noqa: E402
@@ -74,8 +74,8 @@ def main() -> None:
             for size in sizes:
                 for refs in REFERENCES:
                     query = replace(latency_request(refs), working_resolution=size)
-                    (line, line_grids), (band, band_grids) = (
-                        median_estimate(engine, query, args.repeats) for engine in engines
+                    (line, line_grids), (band, band_grids) = median_estimates(
+                        [(engine, query) for engine in engines], args.repeats
                     )
                     print(
                         f"| {name} | {size[0]}x{size[1]} | {refs} | {line:.3f} | {band:.3f} "

@@ -6,8 +6,9 @@
 Paths: cpu/fp32, openvino/fp32, openvino/bf16 (where the CPU has native bf16), and with
 ``--int8`` cpu/int8 and openvino/int8; plus PyTorch eager fp32 on the bundled checkpoint. Speed
 is ``DepthEngine.estimate`` on a 640x480 request (resizing, float64 grids, inference, resizing
-back) at working resolutions 192x256, the model's default and 480x640 with 2 and 6 references;
-ratios are against cpu/fp32 in this run. Accuracy: AbsRel of each path on the synthetic test
+back) at working resolutions 192x256, the model's default and 480x640 with 2 and 6 references
+(the two taking turns, so that their ratio is measured side by side); ratios are against
+cpu/fp32 in this run. Accuracy: AbsRel of each path on the synthetic test
 split and, where present, on real ScanNet frames (``$MVS2D_SHARED``). Cold start:
 ``mvs2d-serve`` (auto) to /readyz, with an empty and with a warm OpenVINO cache. Prints the CPU,
 its bf16 flags and what runs OpenVINO first.
@@ -69,16 +70,25 @@ def cpu_line() -> str:
     return f"CPU: {cpu_model()}; bf16 flags: {', '.join(flags)}; {openvino}"
 
 
-def median_estimate(engine: DepthEngine, query: DepthQuery, repeats: int) -> tuple[float, float]:
-    """Median seconds of one request end to end, and of its float64 grid building."""
-    engine.estimate(query)
-    totals, geometry = [], []
+def median_estimates(
+    runs: list[tuple[DepthEngine, DepthQuery]], repeats: int
+) -> list[tuple[float, float]]:
+    """Per (engine, query): the median seconds of one request end to end and of its float64
+    grid building. The runs take turns, so that the machine's drift hits each alike and their
+    ratios are measured side by side."""
+    for engine, query in runs:
+        engine.estimate(query)
+    totals: list[list[float]] = [[] for _ in runs]
+    geometry: list[list[float]] = [[] for _ in runs]
     for _ in range(repeats):
-        started = time.perf_counter()
-        maps = engine.estimate(query)
-        totals.append(time.perf_counter() - started)
-        geometry.append(maps.timings["geometry"])
-    return statistics.median(totals), statistics.median(geometry)
+        for index, (engine, query) in enumerate(runs):
+            started = time.perf_counter()
+            maps = engine.estimate(query)
+            totals[index].append(time.perf_counter() - started)
+            geometry[index].append(maps.timings["geometry"])
+    return [
+        (statistics.median(t), statistics.median(g)) for t, g in zip(totals, geometry, strict=True)
+    ]
 
 
 def torch_seconds(size: tuple[int, int], refs: int, repeats: int) -> float | None:
@@ -114,9 +124,12 @@ def speed(models: dict[str, Path], repeats: int) -> None:
         options = EngineOptions(provider=provider, precision=precision, reference_cache_mb=0)
         engine = DepthEngine(model, options)
         for size in sizes:
-            for refs in REFERENCES:
-                query = replace(latency_request(refs), working_resolution=size)
-                seconds, grids = median_estimate(engine, query, repeats)
+            runs = [
+                (engine, replace(latency_request(refs), working_resolution=size))
+                for refs in REFERENCES
+            ]
+            timed = median_estimates(runs, repeats)
+            for refs, (seconds, grids) in zip(REFERENCES, timed, strict=True):
                 baseline.setdefault((size, refs), seconds)
                 ratio = baseline[(size, refs)] / seconds
                 two_refs.setdefault((name, size), seconds)

@@ -74,50 +74,68 @@ class PhotometricCost:
         height, width = depth.shape
         ys, xs = np.mgrid[0:height, 0:width]
         pixels = np.stack([xs.ravel(), ys.ravel(), np.ones(height * width)])
-        self.points = np.linalg.inv(k_source) @ pixels * depth.ravel()  # [3, HW]
-        self.source = source_grey.ravel()
+        self.points = (np.linalg.inv(k_source) @ pixels * depth.ravel()).astype(np.float32)
+        """[3, HW] the source's pixels lifted by the depth, in its camera frame."""
+        self.source = source_grey
         self.reference, self.k = reference_grey, np.asarray(k_reference, dtype=np.float64)
         self.size = (height, width)
 
     def __call__(self, ref_from_source: np.ndarray) -> float:
+        """The cost of ``ref_from_source`` [4, 4]; inf where under :data:`MIN_INSIDE_SHARE` of
+        the source lands inside the reference. One [3, 4] projection K [R | t] per call, in
+        float32 (under a thousandth of a pixel of error at 2048 pixels)."""
         height, width = self.size
-        moved = ref_from_source[:3, :3] @ self.points + ref_from_source[:3, 3:4]
-        z = np.maximum(moved[2], 1e-6)
-        image = self.k @ moved
+        projection = self.k @ ref_from_source[:3, :4]
+        image = projection[:, :3].astype(np.float32) @ self.points
+        image += projection[:, 3:].astype(np.float32)
+        z = image[2]  # K's last row is (0, 0, 1): the depth in the reference
+        ahead = z > 0
+        np.maximum(z, 1e-6, out=z)
         x, y = image[0] / z, image[1] / z
-        inside = (moved[2] > 0) & (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
-        if inside.mean() < MIN_INSIDE_SHARE:
+        inside = ahead & (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
+        if np.count_nonzero(inside) < MIN_INSIDE_SHARE * inside.size:
             return np.inf
         sampled = cv2.remap(
-            self.reference,
-            x.reshape(self.size).astype(np.float32),
-            y.reshape(self.size).astype(np.float32),
-            cv2.INTER_LINEAR,
-        ).ravel()
-        return float(np.abs(sampled[inside] - self.source[inside]).mean())
+            self.reference, x.reshape(self.size), y.reshape(self.size), cv2.INTER_LINEAR
+        )
+        difference = cv2.absdiff(sampled, self.source)
+        return float(cv2.mean(difference, mask=inside.reshape(self.size).view(np.uint8))[0])
 
 
 def refine_rotation(cost: Callable[[np.ndarray], float], ref_from_source: np.ndarray) -> np.ndarray:
     """The rotation vector (radians) that :func:`turned` applies to ``ref_from_source`` [4, 4] for
-    the lowest ``cost`` of a pose (a :class:`PhotometricCost`) the pattern search finds; zero where that is not at least
-    :data:`MIN_COST_DROP` of the given pose's cost lower."""
-    given = cost(ref_from_source)
-    vector, best = np.zeros(3), given
-    limit = np.radians(MAX_CORRECTION_DEG)
-    for step in np.radians(STEPS_DEG):
+    the lowest ``cost`` of a pose (a :class:`PhotometricCost`) the pattern search finds; zero
+    where that is not at least :data:`MIN_COST_DROP` of the given pose's cost lower.
+
+    Every step is a whole number of the finest one, so a candidate is a point of that lattice
+    and each is costed once (a search comes back to the point it left at every move)."""
+    finest = min(STEPS_DEG)
+    unit = np.radians(finest)
+    limit = MAX_CORRECTION_DEG / finest  # in lattice units
+    origin = (0, 0, 0)
+    costs = {origin: cost(ref_from_source)}
+
+    def cost_at(point: tuple[int, ...]) -> float:
+        if point not in costs:
+            costs[point] = cost(turned(ref_from_source, np.array(point) * unit))
+        return costs[point]
+
+    point = origin
+    for step in (round(s / finest) for s in STEPS_DEG):
         improved = True
         while improved:
             improved = False
             for axis in range(3):
-                for sign in (1.0, -1.0):
-                    candidate = vector.copy()
-                    candidate[axis] += sign * step
+                for sign in (1, -1):
+                    moved = list(point)
+                    moved[axis] += sign * step
+                    candidate = tuple(moved)
                     if np.linalg.norm(candidate) > limit:
                         continue
-                    value = cost(turned(ref_from_source, candidate))
-                    if value < best:
-                        vector, best, improved = candidate, value, True
-    return vector if best <= (1 - MIN_COST_DROP) * given else np.zeros(3)
+                    if cost_at(candidate) < costs[point]:
+                        point, improved = candidate, True
+    worth_it = costs[point] <= (1 - MIN_COST_DROP) * costs[origin]
+    return np.array(point) * unit if worth_it else np.zeros(3)
 
 
 def refined_poses(

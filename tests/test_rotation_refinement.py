@@ -3,6 +3,8 @@ recovers a known rotation error with exact depth and leaves right poses alone, a
 second pass gives better depth from poses off by a degree, says by how much it turned each
 reference, is skipped where no reference turns, and refuses a model without references."""
 
+from collections.abc import Callable
+
 import cv2
 import numpy as np
 import pytest
@@ -56,20 +58,36 @@ def test_exact_depth_recovers_a_rotation_error() -> None:
     np.testing.assert_allclose(kept, truth, atol=1e-12)
 
 
+TARGET = np.radians(0.5) * np.array([0.0, 1.0, 0.0])
+
+
+def bowl(share: float) -> Callable[[np.ndarray], float]:
+    """A cost of a pose [4, 4]: 1 at the rotation vector ``TARGET``, ``1 / (1 - share)`` at the
+    identity."""
+    steepness = share / (1 - share) / float(TARGET @ TARGET)
+    return lambda pose: (
+        1 + steepness * float(np.sum((cv2.Rodrigues(pose[:3, :3])[0].ravel() - TARGET) ** 2))
+    )
+
+
 def test_no_turn_that_removes_too_little_of_the_cost() -> None:
     """A cost whose minimum lies half a degree away and 2% under the given pose's cost leaves the
     pose as given; one 10% under it, the search goes there."""
-    target = np.radians(0.5) * np.array([0.0, 1.0, 0.0])
-
-    def bowl(share: float):
-        """1 at ``target``, ``1 / (1 - share)`` at the given pose (the identity)."""
-        steepness = share / (1 - share) / float(target @ target)
-        return lambda pose: (
-            1 + steepness * float(np.sum((cv2.Rodrigues(pose[:3, :3])[0].ravel() - target) ** 2))
-        )
-
     assert np.all(refine_rotation(bowl(0.02), np.eye(4)) == 0)
-    np.testing.assert_allclose(refine_rotation(bowl(0.10), np.eye(4)), target, atol=1e-9)
+    np.testing.assert_allclose(refine_rotation(bowl(0.10), np.eye(4)), TARGET, atol=1e-9)
+
+
+def test_the_search_costs_each_pose_once() -> None:
+    """Every move of the pattern search comes back to the pose it left; that one is not costed
+    again (nor any other): each pose the cost sees is new."""
+    cost, seen = bowl(0.10), []
+
+    def counted(pose: np.ndarray) -> float:
+        seen.append(np.round(pose[:3, :3], 12).tobytes())
+        return cost(pose)
+
+    np.testing.assert_allclose(refine_rotation(counted, np.eye(4)), TARGET, atol=1e-9)
+    assert len(seen) == len(set(seen)) > 10
 
 
 def test_a_turn_keeps_the_camera_centre() -> None:
