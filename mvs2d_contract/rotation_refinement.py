@@ -76,8 +76,9 @@ class PhotometricCost:
         pixels = np.stack([xs.ravel(), ys.ravel(), np.ones(height * width)])
         self.points = (np.linalg.inv(k_source) @ pixels * depth.ravel()).astype(np.float32)
         """[3, HW] the source's pixels lifted by the depth, in its camera frame."""
-        self.source = source_grey
-        self.reference, self.k = reference_grey, np.asarray(k_reference, dtype=np.float64)
+        self.source = np.asarray(source_grey, dtype=np.float32)
+        self.reference = np.asarray(reference_grey, dtype=np.float32)
+        self.k = np.asarray(k_reference, dtype=np.float64)
         self.size = (height, width)
 
     def __call__(self, ref_from_source: np.ndarray) -> float:
