@@ -5,8 +5,9 @@ A rotation error of a degree moves a reference's epipolar lines by about a featu
 it leaves in the triangulated depth. Given the depth of a first pass, the rotation of each
 reference about its own camera centre is searched for the one under which the reference,
 warped into the source through that depth, looks most like the source (the mean absolute
-difference of blurred grey levels over the pixels that land inside it); the network then runs
-again with those rotations. The translations are kept as given.
+difference of blurred grey levels over the pixels that land inside it, every second one in each
+direction); the network then runs again with those rotations. The translations are kept as
+given.
 
 A correction that lowers its reference's cost by less than :data:`MIN_COST_DROP` is not made:
 with right poses the first pass's own depth errors still pull the search a few tenths of a
@@ -33,6 +34,10 @@ MIN_COST_DROP = 0.03
 validation scenes at 288x384 and 480x640 (2%, 3%, 5% and 10% tried): a search from poses off by
 1 degree / 2 cm removes a median 13-15% of a reference's cost (a tenth of them under 3.3%), one from
 right poses a median 0.3-0.6% (a tenth over 3.1-4.9%)."""
+PIXEL_STRIDE = 2
+"""The cost is taken over every second source pixel in each direction (both greys are blurred
+over about as much): 4x fewer points, and on 48 validation scenes at 288x384 to 480x640 (24 at
+192x256) the refined depth within 0.0005 AbsRel of the cost over every pixel."""
 GREY_WEIGHTS = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 
@@ -59,7 +64,8 @@ def turned(ref_from_source: np.ndarray, vector: np.ndarray) -> np.ndarray:
 
 class PhotometricCost:
     """The mean absolute grey-level difference between the source and one reference warped into
-    it through the source's depth, as a function of the reference's pose."""
+    it through the source's depth, as a function of the reference's pose (over every
+    :data:`PIXEL_STRIDE`-th source pixel in each direction)."""
 
     def __init__(
         self,
@@ -72,11 +78,14 @@ class PhotometricCost:
         """Greys [H, W] (:func:`grey_view`), intrinsics [3, 3] at H x W, depth [H, W] in the
         poses' unit (the first pass's, at the working resolution)."""
         height, width = depth.shape
-        ys, xs = np.mgrid[0:height, 0:width]
-        pixels = np.stack([xs.ravel(), ys.ravel(), np.ones(height * width)])
-        self.points = (np.linalg.inv(k_source) @ pixels * depth.ravel()).astype(np.float32)
-        """[3, HW] the source's pixels lifted by the depth, in its camera frame."""
-        self.source = np.asarray(source_grey, dtype=np.float32)
+        ys, xs = np.mgrid[0:height:PIXEL_STRIDE, 0:width:PIXEL_STRIDE]
+        self.grid = ys.shape
+        """The shape of the source pixels the cost is taken over."""
+        pixels = np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])
+        lifted = np.linalg.inv(k_source) @ pixels * depth[ys, xs].ravel()
+        self.points = lifted.astype(np.float32)
+        """[3, P] those pixels lifted by the depth, in the source camera's frame."""
+        self.source = np.asarray(source_grey, dtype=np.float32)[ys, xs]
         self.reference = np.asarray(reference_grey, dtype=np.float32)
         self.k = np.asarray(k_reference, dtype=np.float64)
         self.size = (height, width)
@@ -97,10 +106,10 @@ class PhotometricCost:
         if np.count_nonzero(inside) < MIN_INSIDE_SHARE * inside.size:
             return np.inf
         sampled = cv2.remap(
-            self.reference, x.reshape(self.size), y.reshape(self.size), cv2.INTER_LINEAR
+            self.reference, x.reshape(self.grid), y.reshape(self.grid), cv2.INTER_LINEAR
         )
         difference = cv2.absdiff(sampled, self.source)
-        return float(cv2.mean(difference, mask=inside.reshape(self.size).view(np.uint8))[0])
+        return float(cv2.mean(difference, mask=inside.reshape(self.grid).view(np.uint8))[0])
 
 
 def refine_rotation(cost: Callable[[np.ndarray], float], ref_from_source: np.ndarray) -> np.ndarray:
