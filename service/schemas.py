@@ -2,18 +2,20 @@
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt
 
 from mvs2d_contract.poses import Axes, PoseConvention
 
-Matrix3 = list[list[float]]
-Matrix4 = list[list[float]]
+Matrix3 = list[list[StrictFloat]]
+Matrix4 = list[list[StrictFloat]]
 OutputFormat = Literal["npz", "json", "png"]
 
 
 class DepthOptions(BaseModel):
     """The cameras and options of a depth request (the ``metadata`` part of a multipart request,
-    or the top-level fields of a JSON one). Unknown fields are refused, not ignored."""
+    or the top-level fields of a JSON one). Unknown fields are refused, not ignored, and values
+    are taken as JSON types only: a number given as a string, a boolean as ``"yes"`` or ``1``, or
+    a working resolution of ``288.0`` is refused, not converted."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -30,24 +32,24 @@ class DepthOptions(BaseModel):
         "opencv",
         description="Camera axes: opencv (x right, y down, z forward) or opengl (y up, z back).",
     )
-    unit_scale: float = Field(
+    unit_scale: StrictFloat = Field(
         1.0,
         gt=0,
         description="Metres per unit of the poses' translations; depth comes back in that unit.",
     )
-    working_resolution: tuple[int, int] | None = Field(
+    working_resolution: tuple[StrictInt, StrictInt] | None = Field(
         None,
         description="[height, width] the network runs at (multiples of 32); default: the model's "
         "(GET /v1/model: default_working_resolution).",
     )
-    refine_rotations: bool = Field(
+    refine_rotations: StrictBool = Field(
         False,
         description="Refine each reference's rotation by aligning it with the source through "
         "the first pass's depth, then run again (translations kept; a correction only where it "
         "removes 3% of the photometric difference, and no second pass where none does). For "
         "poses off by about a degree (SLAM, phone AR): on the synthetic test split at 288x384 "
-        "it takes AbsRel under 1 degree / 2 cm of error from 0.183 to 0.160, and "
-        "that of correct poses from 0.124 to 0.134; at 192x256 it does not pay. The answer "
+        "it takes AbsRel under 1 degree / 2 cm of error from 0.183 to 0.159, and "
+        "that of correct poses from 0.124 to 0.135; at 192x256 it does not pay. The answer "
         "gives each correction's angle.",
     )
     format: OutputFormat | None = Field(

@@ -387,6 +387,30 @@ def bad_requests() -> list[tuple[str, dict, int, str]]:
             422,
             "working_resolution",
         ),
+        (
+            "boolean as a string",  # not converted, as "yes", "no" or 1 would be by default
+            multipart(good, metadata(refine_rotations="no")),
+            422,
+            "refine_rotations: Input should be a valid boolean",
+        ),
+        (
+            "working resolution as floats",
+            multipart(good, metadata(working_resolution=[96.0, 128])),
+            422,
+            "working_resolution[0]: Input should be a valid integer",
+        ),
+        (
+            "number as a string",
+            multipart(good, metadata(unit_scale="0.05")),
+            422,
+            "unit_scale: Input should be a valid number",
+        ),
+        (
+            "matrix entry as a boolean",
+            multipart(good, json.dumps(metadata()).replace("1.0]]", "true]]", 1)),
+            422,
+            "intrinsics[2][2]: Input should be a valid number",
+        ),
         ("poses not matrices", multipart(good, metadata(poses=[[1, 2, 3]])), 422, "poses"),
         (
             "ragged intrinsics",
