@@ -5,8 +5,8 @@ A rotation error of a degree moves a reference's epipolar lines by about a featu
 it leaves in the triangulated depth. Given the depth of a first pass, the rotation of each
 reference about its own camera centre is searched for the one under which the reference,
 warped into the source through that depth, looks most like the source (the mean absolute
-difference of blurred grey levels over the pixels that land inside it, every second one in each
-direction); the network then runs again with those rotations. The translations are kept as
+difference of grey levels, unblurred, over the pixels that land inside it, every second one in
+each direction); the network then runs again with those rotations. The translations are kept as
 given.
 
 A correction that lowers its reference's cost by less than :data:`MIN_COST_DROP` is not made:
@@ -25,8 +25,6 @@ import numpy as np
 
 STEPS_DEG = (0.5, 0.25, 0.125, 0.0625)
 MAX_CORRECTION_DEG = 2.0
-BLUR_SIGMA_PX = 1.0
-"""Gaussian blur of both grey images, in pixels of the working resolution."""
 MIN_INSIDE_SHARE = 0.1
 """A rotation under which less of the source than this lands inside the reference is refused."""
 MIN_COST_DROP = 0.03
@@ -35,17 +33,20 @@ validation scenes at 288x384 and 480x640 (2%, 3%, 5% and 10% tried): a search fr
 1 degree / 2 cm removes a median 13-15% of a reference's cost (a tenth of them under 3.3%), one from
 right poses a median 0.3-0.6% (a tenth over 3.1-4.9%)."""
 PIXEL_STRIDE = 2
-"""The cost is taken over every second source pixel in each direction (both greys are blurred
-over about as much): 4x fewer points and a 3.5-4.0x faster search from 288x384 up, and on 48
-validation scenes at 288x384 to 480x640 (24 at 192x256) the refined depth within 0.0005 AbsRel
-of the cost over every pixel."""
+"""The cost is taken over every second source pixel in each direction: 4x fewer points and a
+3.5-4.0x faster search from 288x384 up, and on validation scenes the refined depth within 0.001
+AbsRel of the cost over every pixel (48 scenes at 288x384 to 480x640 and 24 at 192x256 with the
+greys blurred as they were then; 24 at 288x384 and 384x512 unblurred)."""
 GREY_WEIGHTS = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 
 def grey_view(view: np.ndarray) -> np.ndarray:
-    """[H, W] float32 blurred grey levels of a network view [3, H, W] in [0, 1]."""
-    grey = np.tensordot(GREY_WEIGHTS, view, axes=1).astype(np.float32)
-    return cv2.GaussianBlur(grey, (0, 0), BLUR_SIGMA_PX)
+    """[H, W] float32 grey levels of a network view [3, H, W] in [0, 1]. Not blurred: against the
+    Gaussian blur of sigma 1 px used until 2026-12-21, the refined depth is 0.0013-0.0090 AbsRel
+    better with poses off on each of 8 validation sets (two of 24 scenes at each working
+    resolution; sigma 0.5 and 0.35 lay between), and from 0.0053 better to 0.0009 worse with
+    right poses."""
+    return np.tensordot(GREY_WEIGHTS, view, axes=1).astype(np.float32)
 
 
 def rotation_matrix(vector: np.ndarray) -> np.ndarray:
