@@ -27,11 +27,15 @@ STEPS_DEG = (0.5, 0.25, 0.125, 0.0625)
 MAX_CORRECTION_DEG = 2.0
 MIN_INSIDE_SHARE = 0.1
 """A rotation under which less of the source than this lands inside the reference is refused."""
-MIN_COST_DROP = 0.03
-"""The least share of its cost a reference's correction must remove to be made. Chosen on 48
-validation scenes at 288x384 and 480x640 (2%, 3%, 5% and 10% tried): a search from poses off by
-1 degree / 2 cm removes a median 13-15% of a reference's cost (a tenth of them under 3.3%), one from
-right poses a median 0.3-0.6% (a tenth over 3.1-4.9%)."""
+MIN_COST_DROP = 0.04
+"""The least share of its cost a reference's correction must remove to be made. First chosen on
+48 validation scenes at 288x384 and 480x640 with blurred greys (2%, 3%, 5% and 10% tried; 3%): a
+search from poses off by 1 degree / 2 cm removed a median 13-15% of a reference's cost (a tenth
+of them under 3.3%), one from right poses a median 0.3-0.6% (a tenth over 3.1-4.9%). With the
+greys unblurred, 4% against 3% on 8 validation sets (two of 24 scenes at each working
+resolution): refined AbsRel with poses off better or equal on 7 (0.0018 worse on one at
+192x256), with right poses better or equal on all 8; 2% and 5%, on four of the sets, worse
+than 4% on some (by up to 0.0019 and 0.0085)."""
 PIXEL_STRIDE = 2
 """The cost is taken over every second source pixel in each direction: 4x fewer points and a
 3.5-4.0x faster search from 288x384 up, and on validation scenes the refined depth within 0.001

@@ -46,10 +46,10 @@ class DepthOptions(BaseModel):
         False,
         description="Refine each reference's rotation by aligning it with the source through "
         "the first pass's depth, then run again (translations kept; a correction only where it "
-        "removes 3% of the photometric difference, and no second pass where none does). For "
+        "removes 4% of the photometric difference, and no second pass where none does). For "
         "poses off by about a degree (SLAM, phone AR): on the synthetic test split at 288x384 "
-        "it takes AbsRel under 1 degree / 2 cm of error from 0.183 to 0.154, and "
-        "that of correct poses from 0.124 to 0.132; at 192x256 it hardly pays. The answer "
+        "it takes AbsRel under 1 degree / 2 cm of error from 0.183 to 0.153, and "
+        "that of correct poses from 0.124 to 0.129; at 192x256 it does not pay. The answer "
         "gives each correction's angle.",
     )
     format: OutputFormat | None = Field(
