@@ -71,13 +71,15 @@ def input_problem(err: InputError) -> HTTPProblem:
 
 def validation_problem(err: ValidationError) -> HTTPProblem:
     """422 naming the first invalid field of a request model (and how many more there are).
-    Its place is written as ``field[i][j]``; pydantic's names of a union's members in the
-    location (``list[list[float]]``, the member a value was tried as) are left out."""
+    Its place is written as ``field[i][j]``: the field as the caller spelt it (an unknown
+    ``working-resolution`` too), then indices and nested field names; pydantic's names of a
+    union's members further on (``list[list[float]]``, the member a value was tried as) are left
+    out."""
     first = err.errors()[0]
     where = "".join(
         f"[{part}]" if isinstance(part, int) else f".{part}"
-        for part in first["loc"]
-        if isinstance(part, int) or part.isidentifier()
+        for position, part in enumerate(first["loc"])
+        if position == 0 or isinstance(part, int) or part.isidentifier()
     ).lstrip(".")
     detail = f"{where or 'body'}: {first['msg']}"
     if len(err.errors()) > 1:

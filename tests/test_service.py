@@ -376,6 +376,12 @@ def bad_requests() -> list[tuple[str, dict, int, str]]:
             "pose_conventon",
         ),
         (
+            "unknown field, not a Python name",
+            multipart(good, metadata(**{"working-resolution": [288, 384]})),
+            422,
+            "working-resolution: Extra inputs are not permitted",
+        ),
+        (
             "odd working resolution",
             multipart(good, metadata(working_resolution=[100, 128])),
             422,
