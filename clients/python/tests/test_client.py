@@ -1,8 +1,10 @@
 """The SDK against a real server: results, typed errors, retries, connection failures."""
 
 import asyncio
+import contextlib
 import os
 import threading
+from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
@@ -15,9 +17,11 @@ from mvs2d_client import (
     InvalidInputError,
     PayloadTooLargeError,
     ServiceConnectionError,
+    ServiceUnavailableError,
     UnsupportedMediaTypeError,
 )
 from mvs2d_client.cli import main
+from mvs2d_client.client import RetryPolicy
 from mvs2d_client.png import encode_png
 
 WORKING = (96, 128)
@@ -121,31 +125,49 @@ def test_too_large_and_invalid(server, views) -> None:
     )
 
 
+@dataclass(frozen=True)
+class _WatchedPolicy(RetryPolicy):
+    """The client's own policy, recording the Retry-After of each wait it is asked for."""
+
+    waits: list = field(default_factory=list)
+    refused: threading.Event = field(default_factory=threading.Event)
+
+    def delay(self, attempt: int, retry_after: str | None) -> float:
+        self.waits.append(retry_after)
+        self.refused.set()
+        return super().delay(attempt, retry_after)
+
+
 def test_a_503_with_retry_after_is_retried_then_succeeds(server, views) -> None:
-    """queue_size = 1: with one request in inference and one queued, a third gets 503."""
+    """queue_size = 1: three callers that keep sending hold the one inference and the one queue
+    place, so a fourth request is refused with 503 and Retry-After; once they stop, its retry
+    succeeds. Not timed: the callers stop only after the refusal was seen."""
     import httpx
+
+    policy = _WatchedPolicy(retries=10)
+    before = _count_503(httpx.get(f"{server.url}/metrics").text)
 
     def busy() -> None:
         with Client(server.url, retries=0) as c:
-            c.depth(
-                views["images"][0],
-                views["images"][1:],
-                views["K"],
-                views["poses"],
-                "world_to_camera",
-                working_resolution=(480, 640),
-            )
+            while not policy.refused.is_set():
+                with contextlib.suppress(ServiceUnavailableError):
+                    c.depth(**frames_request(views, working_resolution=(480, 640)))
 
-    before = _count_503(httpx.get(f"{server.url}/metrics").text)
-    threads = [threading.Thread(target=busy) for _ in range(2)]
+    threads = [threading.Thread(target=busy) for _ in range(3)]
     for t in threads:
         t.start()
-        threading.Event().wait(0.3)
     with Client(server.url, retries=10) as client:
-        result = client.depth(**frames_request(views))
+        client.policy = policy
+        # a request may slip into a place freed between two of the callers' sends: send again
+        for _ in range(20):
+            result = client.depth(**frames_request(views))
+            if policy.waits:
+                break
+    policy.refused.set()
     for t in threads:
         t.join()
     assert result.depth.shape == (480, 640)
+    assert "1" in policy.waits  # the server's Retry-After: 1 of a full queue was honoured
     assert _count_503(httpx.get(f"{server.url}/metrics").text) > before
 
 
