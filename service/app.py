@@ -2,6 +2,7 @@
 
 import logging
 import threading
+from collections.abc import Callable
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
@@ -19,9 +20,12 @@ log = logging.getLogger("mvs2d.service")
 ROUTERS = (depth.router, operations.router, inference_protocol.router)
 
 
-def create_app(settings: Settings, engine: DepthEngine) -> FastAPI:
+def create_app(
+    settings: Settings, engine: DepthEngine, stop: Callable[[], None] = lambda: None
+) -> FastAPI:
     """The app serving ``engine`` (loaded; it is warmed up here, off the event loop) with
-    ``settings``."""
+    ``settings``. ``stop()`` asks the server to shut down; it is called when the warm-up fails
+    (``app.state.service.warm_up_error`` then says why)."""
     state = ServiceState(settings, engine, Metrics())
     path = engine.choice.path
     state.metrics.execution.labels(path.provider, path.precision).set(1)
@@ -38,7 +42,7 @@ def create_app(settings: Settings, engine: DepthEngine) -> FastAPI:
             on_drop=lambda reason: state.metrics.dropped.labels(reason).inc(),
         )
         state.queue.start()
-        threading.Thread(target=_warm_up, args=(state,), daemon=True).start()
+        threading.Thread(target=_warm_up, args=(state, stop), daemon=True).start()
         yield
         await state.queue.stop()
 
@@ -62,9 +66,19 @@ def create_app(settings: Settings, engine: DepthEngine) -> FastAPI:
     return app
 
 
-def _warm_up(state: ServiceState) -> None:
-    """Warm the engine up off the event loop, then mark the service ready."""
-    state.engine.warm_up()
+def _warm_up(state: ServiceState, stop: Callable[[], None]) -> None:
+    """Warm the engine up off the event loop, then mark the service ready; if the warm-up
+    inference fails, record why and ``stop()`` the server (it would never become ready)."""
+    try:
+        state.engine.warm_up()
+    except Exception as err:
+        state.warm_up_error = f"{type(err).__name__}: {str(err).strip()}"
+        log.exception(
+            "warm-up inference failed; stopping",
+            extra={"fields": {"model": state.engine.model_id, "execution": state.engine.path_name}},
+        )
+        stop()
+        return
     state.ready = True
     log.info(
         "model ready",

@@ -88,11 +88,28 @@ def main(argv: list[str] | None = None) -> int:
             "cache_dir is not used: only the openvino provider compiles",
             extra={"fields": {"cache_dir": str(settings.cache_dir), "execution": engine.path_name}},
         )
-    uvicorn.run(
-        create_app(settings, engine),
-        host=settings.host,
-        port=settings.port,
-        timeout_graceful_shutdown=int(settings.drain_seconds),
-        access_log=False,
+    server: uvicorn.Server | None = None
+
+    def stop() -> None:
+        server.should_exit = True
+
+    app = create_app(settings, engine, stop)
+    server = uvicorn.Server(
+        uvicorn.Config(
+            app,
+            host=settings.host,
+            port=settings.port,
+            timeout_graceful_shutdown=int(settings.drain_seconds),
+            access_log=False,
+        )
     )
+    server.run()
+    if not server.started:  # e.g. the port is taken: uvicorn logged why; 3 as uvicorn.run gives
+        return 3
+    if app.state.service.warm_up_error is not None:
+        print(
+            f"mvs2d-serve: the model's warm-up inference failed: {app.state.service.warm_up_error}",
+            file=sys.stderr,
+        )
+        return 2
     return 0

@@ -100,6 +100,14 @@ def not_ready() -> HTTPProblem:
     return HTTPProblem(503, "Not ready", "the model is still loading and warming up", retry_after=1)
 
 
+def warm_up_failed(error: str) -> HTTPProblem:
+    return HTTPProblem(
+        503,
+        "Warm-up failed",
+        f"the model's first inference failed ({error}); the server is stopping",
+    )
+
+
 def install(app: FastAPI) -> None:
     """Answer :class:`HTTPProblem`, :class:`InputError` and request-model errors as problems."""
 

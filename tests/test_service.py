@@ -3,6 +3,7 @@
 import base64
 import io
 import json
+import os
 import signal
 import socket
 import struct
@@ -15,7 +16,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from live_server import running_server
+from live_server import free_port, running_server
 
 from mvs2d_contract.runtime import openvino_backend
 from service.engine import DepthEngine, EngineOptions
@@ -682,3 +683,42 @@ def test_a_missing_or_corrupt_model_stops_startup(tmp_path: Path, content: bytes
     )
     assert done.returncode == 2
     assert f"cannot load model {path}" in done.stderr
+
+
+def test_a_model_that_loads_but_cannot_run_stops_the_server(
+    tmp_path: Path, exported_models
+) -> None:
+    """Its warm-up inference fails: the server exits 2 with the error, never alive and unready."""
+    import subprocess
+    import sys
+
+    import onnx
+    from onnx import helper, numpy_helper
+
+    model = onnx.load(exported_models("scannet"))
+    depth = model.graph.output[0].name
+    for node in model.graph.node:  # depth now passes through a reshape to rows of 1001 values,
+        node.output[:] = [f"{o}_inner" if o == depth else o for o in node.output]
+    model.graph.initializer.append(  # which no working size's H * W fills (1001 = 7 * 11 * 13)
+        numpy_helper.from_array(np.array([-1, 1001], dtype=np.int64), "rows_of_1001")
+    )
+    model.graph.node.extend(
+        [
+            helper.make_node("Reshape", [f"{depth}_inner", "rows_of_1001"], ["rows"]),
+            helper.make_node("Shape", [f"{depth}_inner"], ["depth_shape"]),
+            helper.make_node("Reshape", ["rows", "depth_shape"], [depth]),
+        ]
+    )
+    path = tmp_path / "cannot_run.onnx"
+    onnx.save(model, path)
+    done = subprocess.run(
+        [sys.executable, "-m", "service", "--model", str(path), "--port", str(free_port())],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=Path(__file__).resolve().parents[1],
+        env=dict(os.environ, MVS2D_PROVIDER="cpu", MVS2D_PRECISION="fp32"),
+    )
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert "the model's warm-up inference failed: " in done.stderr
+    assert "Reshape" in done.stderr.strip().splitlines()[-1]  # the runtime's reason, last line
