@@ -561,7 +561,8 @@ def wait_for(condition, timeout: float = 60.0) -> None:
 
 
 SLOW = [480, 640]
-"""A working resolution whose inference takes most of a second here, so requests queue."""
+"""A working resolution whose inference takes about 0.34 s on these 2-core CPUs (the fixture
+model's auto path, openvino/fp32), so requests queue."""
 
 
 def test_sigterm_lets_the_request_in_flight_finish(exported_models) -> None:
@@ -624,14 +625,15 @@ def test_requests_whose_clients_hung_up_are_never_inferred(exported_models) -> N
 
 
 def test_requests_whose_callers_timed_out_are_never_inferred(exported_models) -> None:
-    with running_server(exported_models("scannet"), request_timeout_s=0.3) as (url, _):
+    # 0.1 s: under a third of a SLOW inference here, so a quicker machine still times out
+    with running_server(exported_models("scannet"), request_timeout_s=0.1) as (url, _):
         statuses: list[int] = []
 
         def client() -> None:
             meta = metadata(working_resolution=SLOW)
             response = httpx.post(f"{url}/depth", **multipart(jpeg_bytes(), meta), timeout=120)
             statuses.append(response.status_code)
-            assert "no result within 0.3 s" in response.json()["detail"]
+            assert "no result within 0.1 s" in response.json()["detail"]
 
         threads = [threading.Thread(target=client) for _ in range(3)]
         for t in threads:
