@@ -88,9 +88,8 @@ def main(argv: list[str] | None = None) -> int:
             "cache_dir is not used: only the openvino provider compiles",
             extra={"fields": {"cache_dir": str(settings.cache_dir), "execution": engine.path_name}},
         )
-    server: uvicorn.Server | None = None
 
-    def stop() -> None:
+    def stop() -> None:  # called from the warm-up thread once the server runs
         server.should_exit = True
 
     app = create_app(settings, engine, stop)
