@@ -649,7 +649,8 @@ def test_overload_gets_200_or_503_with_retry_after_and_the_server_recovers(
     exported_models,
 ) -> None:
     with running_server(exported_models("scannet"), queue_size=2) as (url, _):
-        request = multipart(jpeg_bytes(), metadata(working_resolution=[96, 128]))
+        # SLOW, so that 24 callers outnumber what one inference lets through on any machine
+        request = multipart(jpeg_bytes(), metadata(working_resolution=SLOW))
         responses: list[httpx.Response] = []
         start = threading.Barrier(24)
 
