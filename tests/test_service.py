@@ -561,8 +561,8 @@ def wait_for(condition, timeout: float = 60.0) -> None:
 
 
 SLOW = [480, 640]
-"""A working resolution whose inference takes about 0.34 s on these 2-core CPUs (the fixture
-model's auto path, openvino/fp32), so requests queue."""
+"""A working resolution whose inference takes about 0.34 s on the 2-core Intel Xeon with AMX (the
+fixture model's auto path, openvino/fp32), so requests queue."""
 
 
 def test_sigterm_lets_the_request_in_flight_finish(exported_models) -> None:
@@ -625,7 +625,7 @@ def test_requests_whose_clients_hung_up_are_never_inferred(exported_models) -> N
 
 
 def test_requests_whose_callers_timed_out_are_never_inferred(exported_models) -> None:
-    # 0.1 s: under a third of a SLOW inference here, so a quicker machine still times out
+    # 0.1 s: under a third of a SLOW inference (see SLOW), so a quicker machine still times out
     with running_server(exported_models("scannet"), request_timeout_s=0.1) as (url, _):
         statuses: list[int] = []
 
@@ -691,7 +691,8 @@ def test_a_missing_or_corrupt_model_stops_startup(tmp_path: Path, content: bytes
 def test_a_model_that_loads_but_cannot_run_stops_the_server(
     tmp_path: Path, exported_models
 ) -> None:
-    """Its warm-up inference fails: the server exits 2 with the error, never alive and unready."""
+    """Its warm-up inference fails: the server exits 2 with the error, rather than staying alive
+    and never ready."""
     import subprocess
     import sys
 
@@ -700,9 +701,11 @@ def test_a_model_that_loads_but_cannot_run_stops_the_server(
 
     model = onnx.load(exported_models("scannet"))
     depth = model.graph.output[0].name
-    for node in model.graph.node:  # depth now passes through a reshape to rows of 1001 values,
+    # depth now passes through a reshape to rows of 1001 values, which no H * W of multiples of 32
+    # up to 2048 fills: two of 1001's factors 7, 11, 13 would have to divide H / 32 or W / 32 <= 64
+    for node in model.graph.node:
         node.output[:] = [f"{o}_inner" if o == depth else o for o in node.output]
-    model.graph.initializer.append(  # which no working size's H * W fills (1001 = 7 * 11 * 13)
+    model.graph.initializer.append(
         numpy_helper.from_array(np.array([-1, 1001], dtype=np.int64), "rows_of_1001")
     )
     model.graph.node.extend(
