@@ -111,13 +111,23 @@ def parse_infer_request(header: dict, binary: bytes) -> InferRequest:
         options["working_resolution"] = _resolution(parameters["working_resolution"])
     options["intrinsics"] = tensors["intrinsics"].tolist()
     options["poses"] = tensors["poses"].tolist()
+    request_id = header.get("id")
+    if request_id is not None and not isinstance(request_id, str):
+        raise _bad(f"id: must be a string, got {type(request_id).__name__}", "id")
+    binary_outputs = parameters.get("binary_data_output", False)
+    if not isinstance(binary_outputs, bool):
+        raise _bad(
+            f"binary_data_output: must be true or false, got {binary_outputs!r}",
+            "binary_data_output",
+            422,
+        )
     return InferRequest(
-        header.get("id"),
+        request_id,
         source[0],
         list(tensors["references"]),
         options,
         _requested_outputs(header.get("outputs")),
-        parameters.get("binary_data_output", False) is True,
+        binary_outputs,
     )
 
 
@@ -125,7 +135,9 @@ def _tensor(tensor: dict, binary: bytes, offset: int) -> tuple[object, int]:
     """A tensor's values (list of bytes for BYTES, an ndarray otherwise) and the binary bytes
     it took."""
     name, datatype, shape = tensor["name"], tensor.get("datatype"), tensor.get("shape")
-    if not isinstance(shape, list) or not all(isinstance(d, int) and d >= 0 for d in shape):
+    if not isinstance(shape, list) or not all(
+        isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape
+    ):
         raise _bad(f"{name}: shape must be a list of non-negative integers", name)
     wanted = "BYTES" if name in IMAGE_INPUTS else "FP32 or FP64"
     if (name in IMAGE_INPUTS) != (datatype == "BYTES") or (
@@ -133,7 +145,7 @@ def _tensor(tensor: dict, binary: bytes, offset: int) -> tuple[object, int]:
     ):
         raise _bad(f"{name}: datatype must be {wanted}, got {datatype!r}", name)
     count = math.prod(shape)
-    size = (tensor.get("parameters") or {}).get("binary_data_size")
+    size = _object(tensor.get("parameters"), f"{name}: parameters", name).get("binary_data_size")
     if size is not None:
         if not isinstance(size, int) or size < 0 or offset + size > len(binary):
             raise _bad(f"{name}: binary_data_size {size!r} is beyond the body", name)
@@ -197,14 +209,41 @@ def _resolution(value: object) -> list[int]:
     return [height, width]
 
 
+def _object(value: object, where: str, field_name: str) -> dict:
+    """``value`` when it is a JSON object, ``{}`` when absent; a 400 naming ``where`` otherwise."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise _bad(f"{where}: must be an object, got {type(value).__name__}", field_name)
+    return value
+
+
 def _requested_outputs(outputs: object) -> dict[str, bool] | None:
+    """Requested output name -> whether it goes as binary data; None: all outputs."""
     if outputs is None:
         return None
-    if not isinstance(outputs, list) or not all(
-        isinstance(o, dict) and "name" in o for o in outputs
-    ):
+    if not isinstance(outputs, list):
         raise _bad("outputs: must be a list of objects with a name", "outputs")
-    return {o["name"]: bool((o.get("parameters") or {}).get("binary_data", False)) for o in outputs}
+    wanted = {}
+    for index, output in enumerate(outputs):
+        if not isinstance(output, dict) or not isinstance(output.get("name"), str):
+            raise _bad(f"outputs[{index}]: must be an object with a string name", "outputs")
+        parameters = _object(output.get("parameters"), f"outputs[{index}].parameters", "outputs")
+        binary = parameters.get("binary_data", False)
+        if not isinstance(binary, bool):
+            raise _bad(
+                f"outputs[{index}].parameters.binary_data: must be true or false, got {binary!r}",
+                "outputs",
+            )
+        wanted[output["name"]] = binary
+    return wanted
+
+
+def check_outputs(request: InferRequest, available: list[str]) -> None:
+    """A 422 naming the requested outputs the model does not give (checked before inference)."""
+    unknown = sorted(set(request.outputs or {}) - set(available))
+    if unknown:
+        raise _bad(f"outputs: unknown {unknown}; this model gives {available}", "outputs", 422)
 
 
 def output_arrays(maps: DepthMaps) -> dict[str, np.ndarray]:
@@ -221,10 +260,8 @@ def infer_response(
     """The response body and, with binary outputs, the JSON header's length. ``header`` holds
     model_name, model_version and parameters."""
     arrays = output_arrays(maps)
+    check_outputs(request, list(arrays))
     wanted = request.outputs or dict.fromkeys(arrays, request.binary_outputs)
-    unknown = sorted(set(wanted) - set(arrays))
-    if unknown:
-        raise _bad(f"outputs: unknown {unknown}; this model gives {list(arrays)}", "outputs", 422)
     outputs, chunks = [], []
     for name, binary in wanted.items():
         array = np.ascontiguousarray(arrays[name], np.float32)

@@ -133,3 +133,68 @@ def test_errors_are_the_protocols_with_the_depth_status(server) -> None:
     broken = httpx.post(f"{server}/v2/models/mvs2d/infer", content=b"{", timeout=30)
     assert broken.status_code == 400 and "not valid JSON" in broken.json()["error"]
     assert httpx.get(f"{server}/healthz").status_code == 200  # still serving
+
+
+def json_body(**changes: object) -> dict:
+    """The sample as a valid JSON-form infer body, with top-level keys replaced by ``changes``
+    and, for ``tensor_parameters``, the intrinsics tensor's parameters."""
+    views = example_views()
+    images = [base64.b64encode(j).decode() for j in views["jpegs"]]
+    inputs = [
+        {"name": "source", "datatype": "BYTES", "shape": [1], "data": images[:1]},
+        {"name": "references", "datatype": "BYTES", "shape": [2], "data": images[1:]},
+        {"name": "intrinsics", "datatype": "FP64", "shape": [3, 3], "data": views["K"].tolist()},
+        {"name": "poses", "datatype": "FP64", "shape": [3, 4, 4], "data": views["poses"].tolist()},
+    ]
+    if "tensor_parameters" in changes:
+        inputs[2]["parameters"] = changes.pop("tensor_parameters")
+    return {"inputs": inputs, "parameters": PARAMETERS} | changes
+
+
+@pytest.mark.parametrize(
+    ("changes", "status", "message"),
+    [
+        ({"tensor_parameters": "binary"}, 400, "intrinsics: parameters: must be an object"),
+        ({"outputs": [{"name": "depth", "parameters": 3}]}, 400, "outputs[0].parameters: must"),
+        ({"outputs": [{"name": ["depth"]}]}, 400, "outputs[0]: must be an object with a string"),
+        (
+            {"outputs": [{"name": "depth", "parameters": {"binary_data": "yes"}}]},
+            400,
+            "outputs[0].parameters.binary_data: must be true or false",
+        ),
+        (
+            {"parameters": PARAMETERS | {"binary_data_output": "true"}},
+            422,
+            "binary_data_output: must be true or false, got 'true'",
+        ),
+        ({"id": {"run": 1}}, 400, "id: must be a string, got dict"),
+        ({"outputs": [{"name": "normals"}]}, 422, "outputs: unknown ['normals']"),
+    ],
+    ids=[
+        "tensor parameters",
+        "output parameters",
+        "output name",
+        "binary_data",
+        "binary_data_output",
+        "id",
+        "unknown output",
+    ],
+)
+def test_malformed_fields_are_named_and_never_inferred(server, changes, status, message) -> None:
+    def inferences() -> float:
+        text = httpx.get(f"{server}/metrics").text
+        return sum(
+            float(line.split()[-1])
+            for line in text.splitlines()
+            if line.startswith('mvs2d_stage_seconds_count{stage="inference"}')
+        )
+
+    assert (
+        httpx.post(f"{server}/v2/models/mvs2d/infer", json=json_body(), timeout=60).status_code
+        == 200
+    )
+    before = inferences()
+    answer = httpx.post(f"{server}/v2/models/mvs2d/infer", json=json_body(**changes), timeout=60)
+    assert answer.status_code == status, answer.text
+    assert message in answer.json()["error"]
+    assert inferences() == before > 0

@@ -15,6 +15,7 @@ from mvs2d_contract import InputError
 from mvs2d_contract.onnx_io import map_outputs
 from service.inference_protocol import (
     HEADER_LENGTH,
+    check_outputs,
     infer_response,
     parse_infer_request,
     split_body,
@@ -107,6 +108,7 @@ async def infer(request: Request, state: State) -> Response:
     started = time.perf_counter()
     header, binary = split_body(await request.body(), request.headers.get(HEADER_LENGTH))
     parsed = parse_infer_request(header, binary)
+    check_outputs(parsed, state.engine.output_names)
     options = DepthOptions.model_validate(parsed.options)
     result = await estimate(state, request, options, parsed.source, parsed.references, started)
     if result is None:
