@@ -323,6 +323,7 @@ class DepthEngine:
         world_to_camera = to_world_to_camera(p, query.pose_convention, query.axes, query.unit_scale)
         per_metre = DEPTH_UNITS[self.metadata.depth_unit]
         world_to_camera[:, :3, 3] *= per_metre
+        _require_finite(world_to_camera, "poses", "scaled by unit_scale to the model's unit")
         size = (
             check_working_resolution(query.working_resolution)
             if query.working_resolution is not None
@@ -348,12 +349,16 @@ class DepthEngine:
             reference_inputs.append(held)
         image_sizes = [source_size] + [_image_size(r) for r in checked]
         k_resized = [scale_intrinsics(kv, hw, size) for hw, kv in zip(image_sizes, k, strict=True)]
+        _require_finite(
+            np.stack(k_resized), "intrinsics", f"scaled to the {size[0]}x{size[1]} input"
+        )
         images_done = time.perf_counter()
         feed = {"source": source_view}
         depth_scale = 1.0 / (per_metre * query.unit_scale)
         warnings = principal_point_warnings(k, image_sizes)
         if self.multi_view:
             relative = ref_from_source(world_to_camera)
+            _require_finite(relative, "poses", "made relative to the source", first_view=1)
             feed |= self._sampling_feed(np.stack(k_resized), relative, size)
             warnings += self._reference_warnings(feed, relative, depth_scale)
         cameras = (
@@ -544,6 +549,23 @@ def _decoded(reference: CheckedReference) -> tuple[np.ndarray, float]:
         image, _ = decode(reference)
         return checked_image(image, reference.field, reference.view)
     return reference
+
+
+def _require_finite(values: np.ndarray, field: str, step: str, first_view: int = 0) -> None:
+    """An :class:`InputError` naming ``field`` where finite input overflowed on the way to the
+    network (a focal length near 1e308 doubled to a larger working size, say).
+
+    Args:
+        values: [V, ...] per view, the first being view ``first_view`` of the request (0, the
+            source; 1 for transforms relative to the source, the references alone).
+    """
+    bad = ~np.isfinite(values.reshape(len(values), -1)).all(1)
+    if bad.any():
+        raise InputError(
+            field,
+            f"overflows float64 once {step}: its values are too large to be a camera's",
+            int(np.argmax(bad)) + first_view,
+        )
 
 
 def _image_size(reference: CheckedReference) -> tuple[int, int]:

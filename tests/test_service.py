@@ -275,6 +275,10 @@ def bad_requests() -> list[tuple[str, dict, int, str]]:
     negative_focal[0, 0] = -500
     zero_focal = f["K"].copy()
     zero_focal[1, 1] = 0
+    overflowing_focal = f["K"].copy()  # finite, but not once scaled up to the working size
+    overflowing_focal[:2, :2] = np.diag([1e308, 1e308])
+    far_poses = f["poses"].copy()  # finite, but not once multiplied by unit_scale
+    far_poses[:, :3, 3] += 1e300
     cases = [
         (
             "corrupt jpeg",
@@ -357,6 +361,21 @@ def bad_requests() -> list[tuple[str, dict, int, str]]:
         ),
         ("zero focal", multipart(good, metadata(intrinsics=zero_focal.tolist())), 422, "fy=0"),
         (
+            "overflowing focal",
+            multipart(
+                good,
+                metadata(intrinsics=overflowing_focal.tolist(), working_resolution=[960, 1280]),
+            ),
+            422,
+            "intrinsics[0]: overflows float64 once scaled to the 960x1280 input",
+        ),
+        (
+            "overflowing poses",
+            multipart(good, metadata(poses=far_poses.tolist(), unit_scale=1e10)),
+            422,
+            "poses[0]: overflows float64 once scaled by unit_scale",
+        ),
+        (
             "missing convention",
             multipart(good, {k: v for k, v in meta.items() if k != "pose_convention"}),
             422,
@@ -432,6 +451,26 @@ def bad_requests() -> list[tuple[str, dict, int, str]]:
             {"files": multipart(good, meta)["files"][1:], "data": {"metadata": json.dumps(meta)}},
             422,
             "source",
+        ),
+        (
+            "two sources",
+            {
+                "files": multipart(good, meta)["files"]
+                + [("source", ("again.jpg", good[0], "image/jpeg"))],
+                "data": {"metadata": json.dumps(meta)},
+            },
+            422,
+            "source: 2 parts; send one",
+        ),
+        (
+            "two metadata parts",
+            {
+                "files": multipart(good, meta)["files"]
+                + [("metadata", ("m.json", json.dumps(meta).encode(), "application/json"))],
+                "data": {"metadata": json.dumps(meta)},
+            },
+            422,
+            "metadata: 2 parts; send one",
         ),
         (
             "unknown part",
