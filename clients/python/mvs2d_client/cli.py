@@ -66,6 +66,8 @@ def _depth_unit_scale(
 
 
 def depth_command(args: argparse.Namespace) -> int:
+    if not args.out.parent.is_dir():
+        raise UsageError(f"--out: the folder {args.out.parent} does not exist")
     intrinsics = _load_matrices([args.intrinsics], 3)
     poses = _load_matrices(args.poses, 4)
     unit_scale = _depth_unit_scale(args, intrinsics, poses)
@@ -83,7 +85,7 @@ def depth_command(args: argparse.Namespace) -> int:
         )
     for warning in result.warnings:
         print(f"warning: {warning}", file=sys.stderr)
-    if args.out.suffix == ".npy":
+    if args.out.suffix.lower() == ".npy":
         data.write_npy(args.out, result.depth)
     else:
         invalid = data.write_depth_png(args.out, result.depth * unit_scale.metres_per_unit)
@@ -99,6 +101,16 @@ def depth_command(args: argparse.Namespace) -> int:
         print(f"references' rotations refined by {turned} degrees")
     print(units_line(unit_scale))
     return 0
+
+
+def _depth_file_option(text: str) -> Path:
+    """``--out`` of ``depth``: its suffix picks what is written."""
+    path = Path(text)
+    if path.suffix.lower() not in (".png", ".npy"):
+        raise argparse.ArgumentTypeError(
+            f"expected a .png or .npy file, got {text!r} (the suffix picks what is written)"
+        )
+    return path
 
 
 def _unit_scale_option(text: str) -> float | str:
@@ -197,7 +209,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     one.add_argument(
         "--out",
-        type=Path,
+        type=_depth_file_option,
         required=True,
         help=".png (16-bit millimetres of metric depth) or .npy (float32, the poses' unit)",
     )

@@ -34,7 +34,10 @@ def scan_command(args: argparse.Namespace) -> int:
         raise UsageError(
             f"--eval: no ground-truth depth maps <frame>.png in {args.depths or Path(args.folder) / 'depth'}"
         )
+    mesh = _mesh_or_none(args, scene)  # before any frame is sent: Open3D may be missing
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out: {out} is a file; give a folder (made if missing)")
     out.mkdir(parents=True, exist_ok=True)
     poses = scene.poses
     todo, skipped, failed, metrics, resolutions = [], 0, [], [], set()
@@ -114,7 +117,7 @@ def scan_command(args: argparse.Namespace) -> int:
         else:
             print("--eval: no new frame with ground-truth depth")
     if args.fuse or args.mesh:
-        _fuse_scan(args, scene, out)
+        _fuse_scan(args, scene, out, mesh)
     return 1 if failed else 0
 
 
@@ -126,8 +129,20 @@ def _resolutions_text(resolutions: set[tuple[int, int]]) -> str:
     return f", working resolution {listed}"
 
 
-def _fuse_scan(args: argparse.Namespace, scene: Scene, out: Path) -> None:
-    """``--fuse`` / ``--mesh``: OUT/fused.ply (and OUT/mesh.ply) from the depth files in OUT."""
+def _mesh_or_none(args: argparse.Namespace, scene: Scene) -> TsdfMesh | None:
+    """The TSDF volume ``--mesh`` integrates into; a :class:`UsageError` without Open3D."""
+    if not args.mesh:
+        return None
+    settings = MeshSettings(args.mesh_voxel, args.mesh_truncation, args.mesh_max_depth)
+    try:
+        return TsdfMesh(settings, scene.metres_per_unit())
+    except ImportError as err:
+        raise UsageError(str(err)) from None
+
+
+def _fuse_scan(args: argparse.Namespace, scene: Scene, out: Path, mesh: TsdfMesh | None) -> None:
+    """``--fuse`` / ``--mesh``: OUT/fused.ply (and, with ``mesh``, OUT/mesh.ply) from the depth
+    files in OUT."""
     settings = FusionSettings(
         neighbours=args.fuse_neighbours,
         min_agreeing=args.fuse_agree,
@@ -135,13 +150,6 @@ def _fuse_scan(args: argparse.Namespace, scene: Scene, out: Path) -> None:
         max_pixel_error=args.fuse_pixel_error,
         min_confidence=args.fuse_min_confidence,
     )
-    mesh = None
-    if args.mesh:
-        mesh_settings = MeshSettings(args.mesh_voxel, args.mesh_truncation, args.mesh_max_depth)
-        try:
-            mesh = TsdfMesh(mesh_settings, scene.metres_per_unit())
-        except ImportError as err:
-            raise UsageError(str(err)) from None
     frames, missing = scan_outputs.fusion_frames(scene, out, args.axes)
     if not frames:
         raise MVS2DError(f"--fuse: no frame of {args.folder} is done in {out}")

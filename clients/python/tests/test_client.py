@@ -231,3 +231,33 @@ def test_refined_rotations_come_back(server, views, capsys, tmp_path) -> None:
     command += ["--pose-convention", "world_to_camera", "--poses", *map(str, pose_files)]
     assert main([*command, "--working-resolution", "96x128", "--out", str(tmp_path / "d.npy")]) == 0
     assert "references' rotations refined by " in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    ("out", "status", "message"),
+    [
+        ("d.tiff", 2, "expected a .png or .npy file, got"),
+        ("missing/d.png", 2, "--out: the folder"),
+    ],
+    ids=["unknown suffix", "missing folder"],
+)
+def test_an_output_it_cannot_write_is_refused_before_the_request(
+    views, tmp_path, capsys, out, status, message
+) -> None:
+    """No server runs here: the command must stop before it sends anything."""
+    pose_files = []
+    for index, pose in enumerate(views["poses"][:2]):
+        pose_files.append(tmp_path / f"pose{index}.txt")
+        np.savetxt(pose_files[-1], pose)
+    command = ["--server", "http://127.0.0.1:9", "--retries", "0", "depth"]
+    command += ["--source", str(views["images"][0]), "--reference", str(views["images"][1])]
+    command += ["--intrinsics", str(EXAMPLE / "intrinsics.txt"), "--pose-convention"]
+    command += ["world_to_camera", "--poses", *map(str, pose_files)]
+    command += ["--out", str(tmp_path / out)]
+    try:
+        code = main(command)
+    except SystemExit as stopped:  # argparse's refusal of the option
+        code = stopped.code
+    assert code == status
+    assert message in capsys.readouterr().err
+    assert not list(tmp_path.glob("d.*")) and not (tmp_path / "missing").exists()

@@ -179,3 +179,27 @@ def test_scan_fuse_on_the_sample_and_resumed(server, tmp_path: Path, capsys) -> 
     second = capsys.readouterr().out
     assert "0 frames written, 4 already done" in second and f"fused {count} points" in second
     assert (out / "000001_depth.npy").stat().st_mtime_ns == before
+
+
+def test_scan_mesh_without_open3d_stops_before_any_frame(tmp_path: Path, capsys) -> None:
+    """Nothing listens at the URL: the command must stop before it sends a frame, not after
+    scanning them all."""
+    try:
+        import open3d  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        pytest.skip("Open3D is importable here: the mesh extra is installed")
+    out = tmp_path / "out"
+    args = ["--server", "http://127.0.0.1:9", "--retries", "0", "scan", str(EXAMPLE)]
+    args += ["--out", str(out), "--pose-convention", "camera_to_world", "--mesh"]
+    assert main(args) == 2
+    assert "--mesh needs Open3D: pip install 'mvs2d-client[mesh]'" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_scan_out_that_is_a_file_is_refused(tmp_path: Path, capsys) -> None:
+    (tmp_path / "out").write_text("not a folder")
+    args = ["--server", "http://127.0.0.1:9", "scan", str(EXAMPLE), "--out", str(tmp_path / "out")]
+    assert main([*args, "--pose-convention", "camera_to_world"]) == 2
+    assert f"--out: {tmp_path / 'out'} is a file; give a folder" in capsys.readouterr().err
