@@ -11,7 +11,7 @@ from mvs2d_client.ply import GREY, PlyWriter
 from mvs2d_client.png import encode_png
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
+def atomic_write(path: Path, data: bytes) -> None:
     temporary = path.with_name(path.name + ".partial")
     temporary.write_bytes(data)
     os.replace(temporary, path)
@@ -21,7 +21,7 @@ def write_depth_png(path: str | Path, depth_m: np.ndarray) -> int:
     """16-bit PNG in millimetres, 0 = no depth; returns how many pixels were out of range."""
     mm = np.round(np.nan_to_num(depth_m, nan=-1) * 1000)
     invalid = (mm <= 0) | (mm > 65535)
-    _atomic_write(Path(path), encode_png(np.where(invalid, 0, mm).astype(np.uint16)))
+    atomic_write(Path(path), encode_png(np.where(invalid, 0, mm).astype(np.uint16)))
     return int(invalid.sum())
 
 
@@ -30,7 +30,7 @@ def write_npy(path: str | Path, values: np.ndarray) -> None:
 
     buffer = io.BytesIO()
     np.save(buffer, values.astype(np.float32))
-    _atomic_write(Path(path), buffer.getvalue())
+    atomic_write(Path(path), buffer.getvalue())
 
 
 RAMP_STOPS = np.array([[253, 231, 37], [94, 201, 98], [33, 145, 140], [59, 82, 139], [68, 1, 84]])
@@ -65,7 +65,7 @@ def colourise(depth: np.ndarray, low: float | None = None, high: float | None = 
 
 
 def write_preview_png(path: str | Path, depth: np.ndarray) -> None:
-    _atomic_write(Path(path), encode_png(colourise(depth)))
+    atomic_write(Path(path), encode_png(colourise(depth)))
 
 
 def write_ply(

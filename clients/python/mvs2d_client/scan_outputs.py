@@ -2,9 +2,11 @@
 
 Per frame ``<name>``: ``_confidence.npy``, ``_preview.png``, ``.ply`` (camera frame),
 ``_depth.npy`` (float32, the poses' unit) and, last, ``_depth.png`` (16-bit millimetres of metric
-depth), whose presence marks the frame done.
+depth), whose presence marks the frame done. ``scan.json``: the settings the first run that
+wrote frames there made them with.
 """
 
+import json
 from pathlib import Path
 from typing import Protocol
 
@@ -23,9 +25,34 @@ class DepthMapsLike(Protocol):
     confidence: np.ndarray
 
 
+SETTINGS_FILE = "scan.json"
+DONE_SUFFIX = "_depth.png"
+
+
+def settings_changes(out: Path, settings: dict[str, object]) -> list[str]:
+    """``"key: A before, B now"`` for each setting that differs from those ``out``'s frames were
+    made with. Where ``out`` has no record, none: the record is written if no frame is there yet
+    (a folder of frames made without one cannot be checked).
+
+    Args:
+        settings: what shapes a frame's files (JSON values), e.g. ``working_resolution``.
+    """
+    path = out / SETTINGS_FILE
+    if not path.is_file():
+        if not any(out.glob(f"*{DONE_SUFFIX}")):
+            data.atomic_write(path, json.dumps(settings, indent=1).encode())
+        return []
+    before = json.loads(path.read_text())
+    return [
+        f"{key}: {before.get(key)!r} before, {value!r} now"
+        for key, value in settings.items()
+        if before.get(key) != value
+    ]
+
+
 def is_done(out: Path, name: str) -> bool:
     """Whether frame ``name``'s outputs are complete in ``out``."""
-    return (out / f"{name}_depth.png").is_file()
+    return (out / f"{name}{DONE_SUFFIX}").is_file()
 
 
 def write_frame(
@@ -49,7 +76,7 @@ def write_frame(
         min_confidence,
     )
     data.write_npy(out / f"{stem}_depth.npy", result.depth)
-    data.write_depth_png(out / f"{stem}_depth.png", result.depth * metres_per_unit)
+    data.write_depth_png(out / f"{stem}{DONE_SUFFIX}", result.depth * metres_per_unit)
 
 
 def fusion_frames(scene: Scene, out: Path, axes: str) -> tuple[list[FusionFrame], list[str]]:

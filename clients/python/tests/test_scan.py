@@ -91,6 +91,27 @@ def test_scan_runs_at_the_working_resolution_asked_for(server, tmp_path: Path, c
     assert "0 frames written" in refused and "working_resolution" in refused
 
 
+def test_resuming_with_other_settings_says_so(server, tmp_path: Path, capsys) -> None:
+    """Frames already done at one working resolution are kept on a run that asks another, and
+    the run says which settings differ; a run with the first settings says nothing."""
+    folder = make_scannet_folder(tmp_path / "scene")
+    scan = ["--server", server.url, "scan", str(folder), "--out", str(tmp_path / "out")]
+    scan += ["--pose-convention", "camera_to_world"]
+    assert main([*scan, "--working-resolution", "64x96"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    (tmp_path / "out" / "000002_depth.png").unlink()
+    assert main([*scan, "--references", "1"]) == 0
+    printed = capsys.readouterr()
+    assert "1 frames written, 2 already done" in printed.out
+    assert (
+        "warning: the 2 frames already done in " in printed.err
+        and 'working_resolution: [64, 96] before, "the model\'s" now; references: 2 before, 1 now'
+        in printed.err
+    )
+    assert main([*scan, "--working-resolution", "64x96"]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("text", ["288", "288x", "x384", "288x384.5", "288x384x2", "288*384"])
 def test_a_malformed_working_resolution_is_a_usage_error(text: str, capsys) -> None:
     from mvs2d_client.cli import build_parser
