@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.engine import DepthMaps
+from service.json_text import loads_strict
 from service.problems import HTTPProblem
 
 HEADER_LENGTH = "Inference-Header-Content-Length"
@@ -64,8 +65,8 @@ def split_body(body: bytes, header_length: str | None) -> tuple[dict, bytes]:
         if not 0 <= length <= len(body):
             raise _bad(f"{HEADER_LENGTH}: {length} is outside the body's {len(body)} bytes")
     try:
-        header = json.loads(body[:length])
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        header = loads_strict(body[:length])
+    except ValueError as err:  # not JSON, not UTF-8, or a key given twice
         raise _bad(f"body: the JSON header is not valid JSON: {err}") from None
     if not isinstance(header, dict):
         raise _bad("body: the JSON header must be an object")

@@ -2,13 +2,13 @@
 
 import base64
 import binascii
-import json
 
 import numpy as np
 from fastapi import Request
 from starlette.datastructures import UploadFile
 
 from service.images import EncodedImage, decode, header_warnings, read_header
+from service.json_text import loads_strict
 from service.problems import HTTPProblem
 from service.schemas import DepthJSONRequest, DepthOptions
 from service.settings import Settings
@@ -82,8 +82,8 @@ async def _multipart(
 
 def _json(text: str | bytes, where: str, field: str | None) -> object:
     try:
-        return json.loads(text)
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        return loads_strict(text)
+    except ValueError as err:  # not JSON, not UTF-8, or a key given twice
         raise HTTPProblem(400, "Malformed JSON", f"{where}: {err}", field) from None
 
 

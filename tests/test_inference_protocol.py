@@ -132,6 +132,10 @@ def test_errors_are_the_protocols_with_the_depth_status(server) -> None:
     assert answer.status_code == 400 and answer.json() == {"error": "source[0]: not valid base64"}
     broken = httpx.post(f"{server}/v2/models/mvs2d/infer", content=b"{", timeout=30)
     assert broken.status_code == 400 and "not valid JSON" in broken.json()["error"]
+    twice = b'{"inputs": [], "inputs": []}'  # json.loads would keep the last one
+    doubled = httpx.post(f"{server}/v2/models/mvs2d/infer", content=twice, timeout=30)
+    assert doubled.status_code == 400
+    assert "key 'inputs' is given twice in one object" in doubled.json()["error"]
     assert httpx.get(f"{server}/healthz").status_code == 200  # still serving
 
 

@@ -445,6 +445,12 @@ def bad_requests() -> list[tuple[str, dict, int, str]]:
             "intrinsics",
         ),
         ("junk metadata", multipart(good, "{not json"), 400, "metadata"),
+        (
+            "a key twice",  # json.loads would keep the last one
+            multipart(good, json.dumps(meta)[:-1] + ', "unit_scale": 0.01, "unit_scale": 1}'),
+            400,
+            "metadata: key 'unit_scale' is given twice in one object",
+        ),
         ("metadata missing", {"files": multipart(good, meta)["files"]}, 422, "metadata"),
         (
             "source missing",
