@@ -259,9 +259,9 @@ def infer_response(
     request: InferRequest, maps: DepthMaps, header: dict
 ) -> tuple[bytes, int | None]:
     """The response body and, with binary outputs, the JSON header's length. ``header`` holds
-    model_name, model_version and parameters."""
+    model_name, model_version and parameters; the requested outputs were checked against the
+    model's by :func:`check_outputs` before it ran."""
     arrays = output_arrays(maps)
-    check_outputs(request, list(arrays))
     wanted = request.outputs or dict.fromkeys(arrays, request.binary_outputs)
     outputs, chunks = [], []
     for name, binary in wanted.items():
