@@ -331,6 +331,12 @@ class DepthEngine:
                 source_size, int(np.prod(self.metadata.default_resolution))
             )
         )
+        # before any image is resized: a camera that overflows needs none
+        image_sizes = [source_size] + [_image_size(r) for r in checked]
+        k_resized = [scale_intrinsics(kv, hw, size) for hw, kv in zip(image_sizes, k, strict=True)]
+        _require_finite(
+            np.stack(k_resized), "intrinsics", f"scaled to the {size[0]}x{size[1]} input"
+        )
         source_view = np.empty((1, 3, *size), dtype=np.float32)
         write_view(source_image, source_white, source_view[0])
         digests, reference_inputs = [], []
@@ -347,11 +353,6 @@ class DepthEngine:
                 views_kept.append(view)
                 held = view if held is None else held
             reference_inputs.append(held)
-        image_sizes = [source_size] + [_image_size(r) for r in checked]
-        k_resized = [scale_intrinsics(kv, hw, size) for hw, kv in zip(image_sizes, k, strict=True)]
-        _require_finite(
-            np.stack(k_resized), "intrinsics", f"scaled to the {size[0]}x{size[1]} input"
-        )
         images_done = time.perf_counter()
         feed = {"source": source_view}
         depth_scale = 1.0 / (per_metre * query.unit_scale)

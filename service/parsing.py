@@ -60,10 +60,8 @@ async def _multipart(
             f"unknown parts {unknown}; expected source, references, metadata",
         )
     for name in ("source", "metadata"):
-        if len(form.getlist(name)) > 1:
-            raise HTTPProblem(
-                422, "Invalid request", f"{name}: {len(form.getlist(name))} parts; send one", name
-            )
+        if (count := len(form.getlist(name))) > 1:
+            raise HTTPProblem(422, "Invalid request", f"{name}: {count} parts; send one", name)
     source = form.get("source")
     if not isinstance(source, UploadFile):
         raise HTTPProblem(422, "Invalid request", "source: a file part is required", "source")

@@ -12,6 +12,7 @@ from mvs2d_client.png import encode_png
 
 
 def atomic_write(path: Path, data: bytes) -> None:
+    """``data`` into ``path`` by way of ``path.partial``: a reader never sees half a file."""
     temporary = path.with_name(path.name + ".partial")
     temporary.write_bytes(data)
     os.replace(temporary, path)
