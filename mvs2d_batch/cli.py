@@ -64,10 +64,15 @@ def main(argv: list[str] | None = None) -> int:
             args.images,
             args.references,
             args.axes,
+            args.working_resolution,
+            args.refine_rotations,
+            args.min_confidence,
         )
     except (ValueError, OSError) as err:  # UsageError is a ValueError
         print(f"mvs2d-batch: {err}", file=sys.stderr)
         return 2
+    for warning in todo.warnings:
+        print(f"mvs2d-batch: warning: {warning}", file=sys.stderr)
     started = time.perf_counter()
     failed, written, engine_seconds = list(todo.failed), 0, 0.0
     if todo.rows:

@@ -13,11 +13,13 @@ from mvs2d_client.sequence import read_sequence
 @dataclass
 class Plan:
     """``rows`` for Ray (plain values; a frame's views, cameras and poses as one JSON string),
-    frames ``skipped`` as done, ``failed`` (name: why)."""
+    frames ``skipped`` as done, ``failed`` (name: why), and ``warnings``: output folders whose
+    frames done were made with other settings (their ``scan.json``)."""
 
     rows: list[dict]
     skipped: int
     failed: list[str]
+    warnings: list[str]
 
 
 def output_folder(out: Path, folder: Path, several: bool) -> Path:
@@ -33,9 +35,14 @@ def plan(
     images: Path | None,
     references: int,
     axes: str = "opencv",
+    working_resolution: tuple[int, int] | None = None,
+    refine_rotations: bool = False,
+    min_confidence: float = 0.0,
 ) -> Plan:
-    """The frames of ``folders`` not yet done in their output folders."""
-    rows, skipped, failed = [], 0, []
+    """The frames of ``folders`` not yet done in their output folders; each output folder's
+    ``scan.json`` records the settings (as ``mvs2d-client scan`` does), or is checked against
+    them where frames are done there."""
+    rows, skipped, failed, warnings = [], 0, [], []
     names = [folder.name for folder in folders]
     if len(set(names)) != len(names):
         raise ValueError(
@@ -46,9 +53,14 @@ def plan(
         target = output_folder(out, folder, len(folders) > 1)
         target.mkdir(parents=True, exist_ok=True)
         poses, unit = scene.poses, scene.metres_per_unit()
+        settings = scan_outputs.frame_settings(
+            scene, working_resolution, references, refine_rotations, axes, min_confidence
+        )
+        changes = scan_outputs.settings_changes(target, settings)
+        done = 0
         for index, frame in enumerate(scene.frames):
             if scan_outputs.is_done(target, frame.name):
-                skipped += 1
+                done += 1
                 continue
             chosen = choose_references(poses, index, scene.pose_convention, references, unit)
             if not chosen:
@@ -72,4 +84,7 @@ def plan(
                     "unit_scale": unit,
                 }
             )
-    return Plan(rows, skipped, failed)
+        skipped += done
+        if changes and done:
+            warnings.append(scan_outputs.settings_warning(target, done, changes))
+    return Plan(rows, skipped, failed, warnings)

@@ -1,6 +1,7 @@
 """``mvs2d-batch`` in local Ray mode on a small folder: the same files as the HTTP scan, frame
 by frame, and a second run skips what is done."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -34,8 +35,8 @@ def small_folder(root: Path) -> Path:
     return root
 
 
-def batch(folder: Path, out: Path, model: Path) -> subprocess.CompletedProcess:
-    command = [sys.executable, "-m", "mvs2d_batch.cli", str(folder), "--out", str(out)]
+def batch(folder: Path, out: Path, model: Path, *options: str) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", "mvs2d_batch.cli", str(folder), "--out", str(out), *options]
     command += ["--pose-convention", "camera_to_world", "--model", str(model)]
     command += ["--provider", "cpu", "--precision", "fp32", "--threads", "2"]
     return subprocess.run(command, capture_output=True, text=True, timeout=600)
@@ -60,6 +61,17 @@ def test_batch_writes_what_the_scan_writes(tmp_path: Path, exported_models) -> N
     again = batch(folder, tmp_path / "batch", model)
     assert again.returncode == 0 and "0 frames written, 3 already done, 0 failed" in again.stdout
     assert "Ray: " not in again.stdout  # nothing to do: Ray is not started
+    assert "warning" not in again.stderr
+    records = [
+        json.loads((tmp_path / side / "scan.json").read_text()) for side in ("http", "batch")
+    ]
+    assert records[0] == records[1] and records[1]["working_resolution"] == "the model's"
+    other = batch(folder, tmp_path / "batch", model, "--working-resolution", "64x96")
+    assert other.returncode == 0 and "3 already done" in other.stdout
+    assert (
+        "mvs2d-batch: warning: the 3 frames already done in " in other.stderr
+        and 'working_resolution: "the model\'s" before, [64, 96] now' in other.stderr
+    )
 
 
 def test_batch_refuses_what_does_not_fit(tmp_path: Path, exported_models) -> None:

@@ -46,14 +46,17 @@ def scan_command(args: argparse.Namespace) -> int:
             skipped += 1
         else:
             todo.append(index)
-    changes = scan_outputs.settings_changes(out, _frame_settings(args, scene))
+    settings = scan_outputs.frame_settings(
+        scene,
+        args.working_resolution,
+        args.references,
+        args.refine_rotations,
+        args.axes,
+        args.min_confidence,
+    )
+    changes = scan_outputs.settings_changes(out, settings)
     if changes and skipped:
-        print(
-            f"warning: the {skipped} frames already done in {out} were made with other settings "
-            f"({'; '.join(changes)}); they are kept as they are, and frames written now use this "
-            "run's (another --out makes them all anew)",
-            file=sys.stderr,
-        )
+        print(f"warning: {scan_outputs.settings_warning(out, skipped, changes)}", file=sys.stderr)
     progress = tqdm(total=len(todo), unit="frame", file=sys.stderr, disable=not todo)
     started = time.monotonic()
 
@@ -127,20 +130,6 @@ def scan_command(args: argparse.Namespace) -> int:
     if args.fuse or args.mesh:
         _fuse_scan(args, scene, out, mesh)
     return 1 if failed else 0
-
-
-def _frame_settings(args: argparse.Namespace, scene: Scene) -> dict[str, object]:
-    """What shapes a frame's files, as JSON values (``scan.json``)."""
-    resolution = args.working_resolution
-    return {
-        "working_resolution": "the model's" if resolution is None else list(resolution),
-        "references": args.references,
-        "refine_rotations": args.refine_rotations,
-        "pose_convention": scene.pose_convention,
-        "axes": args.axes,
-        "metres_per_unit": scene.metres_per_unit(),
-        "min_confidence": args.min_confidence,
-    }
 
 
 def _resolutions_text(resolutions: set[tuple[int, int]]) -> str:

@@ -29,18 +29,43 @@ SETTINGS_FILE = "scan.json"
 DONE_SUFFIX = "_depth.png"
 
 
+def frame_settings(
+    scene: Scene,
+    working_resolution: tuple[int, int] | None,
+    references: int,
+    refine_rotations: bool,
+    axes: str,
+    min_confidence: float,
+) -> dict[str, object]:
+    """What shapes a frame's files, as JSON values (``scan.json``): the request's options, the
+    poses' reading and the PLY's confidence cut."""
+    return {
+        "working_resolution": "the model's"
+        if working_resolution is None
+        else list(working_resolution),
+        "references": references,
+        "refine_rotations": refine_rotations,
+        "pose_convention": scene.pose_convention,
+        "axes": axes,
+        "metres_per_unit": scene.metres_per_unit(),
+        "min_confidence": min_confidence,
+    }
+
+
 def settings_changes(out: Path, settings: dict[str, object]) -> list[str]:
     """``"key: A before, B now"`` for each setting that differs from those ``out``'s frames were
-    made with. Where ``out`` has no record, none: the record is written if no frame is there yet
-    (a folder of frames made without one cannot be checked).
+    made with. Where no frame is done in ``out`` yet, none, and ``settings`` become the record;
+    where frames are done but no record is there (made before records), none either: they
+    cannot be checked.
 
     Args:
-        settings: what shapes a frame's files (JSON values), e.g. ``working_resolution``.
+        settings: what shapes a frame's files (:func:`frame_settings`).
     """
     path = out / SETTINGS_FILE
+    if not any(out.glob(f"*{DONE_SUFFIX}")):
+        data.atomic_write(path, json.dumps(settings, indent=1).encode())
+        return []
     if not path.is_file():
-        if not any(out.glob(f"*{DONE_SUFFIX}")):
-            data.atomic_write(path, json.dumps(settings, indent=1).encode())
         return []
     before = json.loads(path.read_text())
     return [
@@ -48,6 +73,16 @@ def settings_changes(out: Path, settings: dict[str, object]) -> list[str]:
         for key, value in settings.items()
         if before.get(key) != value
     ]
+
+
+def settings_warning(out: Path, done: int, changes: list[str]) -> str:
+    """The warning that ``done`` frames in ``out`` were made with other settings
+    (:func:`settings_changes`), and what happens to them."""
+    return (
+        f"the {done} frames already done in {out} were made with other settings "
+        f"({'; '.join(changes)}); they are kept as they are, and frames written now use this "
+        "run's (another --out makes them all anew)"
+    )
 
 
 def is_done(out: Path, name: str) -> bool:

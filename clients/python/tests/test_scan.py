@@ -93,7 +93,8 @@ def test_scan_runs_at_the_working_resolution_asked_for(server, tmp_path: Path, c
 
 def test_resuming_with_other_settings_says_so(server, tmp_path: Path, capsys) -> None:
     """Frames already done at one working resolution are kept on a run that asks another, and
-    the run says which settings differ; a run with the first settings says nothing."""
+    the run says which settings differ; a run with the first settings says nothing, nor one
+    into a folder whose frames are all gone (its settings are then the record)."""
     folder = make_scannet_folder(tmp_path / "scene")
     scan = ["--server", server.url, "scan", str(folder), "--out", str(tmp_path / "out")]
     scan += ["--pose-convention", "camera_to_world"]
@@ -109,6 +110,12 @@ def test_resuming_with_other_settings_says_so(server, tmp_path: Path, capsys) ->
         in printed.err
     )
     assert main([*scan, "--working-resolution", "64x96"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    for done in (tmp_path / "out").glob("*_depth.png"):
+        done.unlink()  # no frame done: the record becomes the next run's settings
+    assert main([*scan, "--references", "1"]) == 0
+    (tmp_path / "out" / "000002_depth.png").unlink()
+    assert main([*scan, "--references", "1"]) == 0
     assert "warning" not in capsys.readouterr().err
 
 
