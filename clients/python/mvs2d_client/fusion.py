@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mvs2d_client.camera import back_project, project, to_camera, to_world
+from mvs2d_client.camera import back_project, to_world
 from mvs2d_client.ply import GREY, PlyWriter
 from mvs2d_client.scene import choose_references
 
@@ -110,10 +110,23 @@ class _MapCache:
         else:
             maps = self.frames[index].read()
             maps.depth = np.nan_to_num(np.asarray(maps.depth, np.float64), nan=0.0)
+            _check_sizes(self.frames[index].name, maps)
             self.maps[index] = maps
             if len(self.maps) > self.size:
                 self.maps.popitem(last=False)
         return self.maps[index]
+
+
+def _check_sizes(name: str, maps: FrameMaps) -> None:
+    """A ValueError naming the frame where its confidence or colour is not the depth's size."""
+    height, width = maps.depth.shape
+    others = {"confidence": maps.confidence, "colour": maps.colour}
+    for what, image in others.items():
+        if image is not None and np.shape(image)[:2] != (height, width):
+            shape = np.shape(image)
+            raise ValueError(
+                f"{name}: {what} {shape[1]}x{shape[0]} and depth {width}x{height} differ"
+            )
 
 
 def fuse(
@@ -152,56 +165,101 @@ def _filter_one(
     neighbours: list[tuple[FusionFrame, FrameMaps]],
     settings: FusionSettings,
 ) -> FilteredFrame:
+    """The round trips run in this frame's camera: one 3x3 map and a shift per direction and
+    neighbour (each frame's K and the relative pose composed), on [3, M] columns of pixels."""
     depth = own.depth  # float64, NaN cleaned (see _MapCache)
     height, width = depth.shape
     valid = (depth > 0) & (np.asarray(own.confidence) >= settings.min_confidence)
     v, u = np.nonzero(valid)
     d = depth[v, u]
-    camera = back_project(frame.intrinsics, u, v, d)
-    world = to_world(frame.world_to_camera, camera)
-    point_sum, colour_sum = world.copy(), _colours(own.colour, v, u).astype(np.float64)
+    pixels = _homogeneous(u, v)
+    camera = np.linalg.inv(frame.intrinsics) @ pixels * d  # [3, M], this camera
+    max_squared_error = settings.max_pixel_error**2
+    point_sum = camera.copy()
+    colour_sum = _colours(own.colour, v * width + u).astype(np.int32)
     agreeing = np.zeros(len(d), np.int64)
     for other, maps in neighbours:
-        x, y, z = project(other.intrinsics, to_camera(other.world_to_camera, world))
-        ui, vi = np.round(x).astype(np.int64), np.round(y).astype(np.int64)
+        to_other = other.world_to_camera @ _rigid_inverse(frame.world_to_camera)
+        there = _transform(
+            other.intrinsics @ to_other[:3, :3], other.intrinsics @ to_other[:3, 3], camera
+        )
+        ui, vi, z = _pixels(there)
         other_depth = maps.depth
         oh, ow = other_depth.shape
         inside = (z > 0) & (ui >= 0) & (ui < ow) & (vi >= 0) & (vi < oh)
-        ui, vi = np.where(inside, ui, 0), np.where(inside, vi, 0)
-        seen = np.where(inside, other_depth[vi, ui], 0.0)
-        back = to_world(other.world_to_camera, back_project(other.intrinsics, ui, vi, seen))
-        bx, by, bz = project(frame.intrinsics, to_camera(frame.world_to_camera, back))
-        pixel_error = np.hypot(bx - u, by - v)
+        flat = np.where(inside, vi * ow + ui, 0)
+        seen = np.where(inside, np.take(other_depth, flat), 0.0)
+        back_pose = _rigid_inverse(to_other)
+        back = _transform(  # the neighbour's point at (ui, vi), in this camera
+            back_pose[:3, :3] @ np.linalg.inv(other.intrinsics),
+            back_pose[:3, 3],
+            _homogeneous(ui, vi) * seen,
+        )
+        bx, by, bz = _pixels(frame.intrinsics @ back, rounded=False)
         agrees = (
             inside
             & (seen > 0)
             & (bz > 0)
-            & (pixel_error <= settings.max_pixel_error)
+            & ((bx - pixels[0]) ** 2 + (by - pixels[1]) ** 2 <= max_squared_error)
             & (np.abs(bz - d) <= settings.max_relative_depth * d)
         )
         agreeing += agrees
-        point_sum[agrees] += back[agrees]
-        colour_sum[agrees] += _colours(maps.colour, vi[agrees], ui[agrees])
+        np.add(point_sum, back, out=point_sum, where=agrees)
+        colours = _colours(maps.colour, flat) * agrees[:, None]  # uint8
+        colour_sum += colours
     keep = agreeing >= settings.min_agreeing
-    count = (agreeing[keep] + 1)[:, None]
+    count = agreeing[keep] + 1
     normals = _normals(frame, depth)[v[keep], u[keep]]
     kept_depth = np.zeros((height, width))
     kept_depth[v[keep], u[keep]] = d[keep]
     return FilteredFrame(
         frame,
-        point_sum[keep] / count,
+        to_world(frame.world_to_camera, (point_sum[:, keep] / count).T),
         normals,
-        np.round(colour_sum[keep] / count).astype(np.uint8),
+        np.round(colour_sum[keep] / count[:, None]).astype(np.uint8),
         kept_depth,
         own.colour,
     )
 
 
-def _colours(colour: np.ndarray | None, v: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """[M, 3] uint8 colours at the pixels (grey without an image)."""
+def _homogeneous(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """[3, M] float64 columns (u, v, 1) of pixels [M]."""
+    columns = np.ones((3, len(u)))
+    columns[0], columns[1] = u, v
+    return columns
+
+
+def _rigid_inverse(pose: np.ndarray) -> np.ndarray:
+    """The inverse of a rigid [4, 4] transform (the exact inverse of its rotation)."""
+    inverse = np.eye(4)
+    inverse[:3, :3] = np.linalg.inv(pose[:3, :3])
+    inverse[:3, 3] = -inverse[:3, :3] @ pose[:3, 3]
+    return inverse
+
+
+def _transform(matrix: np.ndarray, shift: np.ndarray, columns: np.ndarray) -> np.ndarray:
+    """``matrix`` [3, 3] @ ``columns`` [3, M] + ``shift`` [3]."""
+    out = matrix @ columns
+    out += shift[:, None]
+    return out
+
+
+def _pixels(image: np.ndarray, rounded: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel x, y [M] (rounded to integers, or not) and z [M] of [3, M] image-plane columns
+    K p (K's last row is 0 0 1, so z is the camera depth); meaningless where z <= 0."""
+    z = image[2]
+    scale = 1.0 / np.where(z > 0, z, 1.0)
+    x, y = image[0] * scale, image[1] * scale
+    if rounded:
+        x, y = np.rint(x).astype(np.intp), np.rint(y).astype(np.intp)
+    return x, y, z
+
+
+def _colours(colour: np.ndarray | None, flat: np.ndarray) -> np.ndarray:
+    """[M, 3] uint8 colours at the pixels of flat indices ``flat`` (grey without an image)."""
     if colour is None:
-        return np.broadcast_to(GREY, (len(v), 3))
-    return np.asarray(colour)[v, u]
+        return np.broadcast_to(GREY, (len(flat), 3))
+    return np.take(np.asarray(colour).reshape(-1, 3), flat, axis=0)
 
 
 def _normals(frame: FusionFrame, depth: np.ndarray) -> np.ndarray:

@@ -140,13 +140,7 @@ def _reader(out: Path, frame: Frame):
     def read() -> FrameMaps:
         depth = np.load(out / f"{frame.name}_depth.npy")
         confidence = np.load(out / f"{frame.name}_confidence.npy")
-        colour = _colour_or_none(frame.image)
-        if colour is not None and colour.shape[:2] != depth.shape:
-            raise ValueError(
-                f"{frame.name}: image {colour.shape[1]}x{colour.shape[0]} and depth "
-                f"{depth.shape[1]}x{depth.shape[0]} differ"
-            )
-        return FrameMaps(depth, confidence, colour)
+        return FrameMaps(depth, confidence, _colour_or_none(frame.image))
 
     return read
 

@@ -88,6 +88,22 @@ def test_fusion_settings_are_checked() -> None:
         FusionSettings(neighbours=4, window=3)
 
 
+def test_maps_of_another_size_are_refused_naming_the_frame(tmp_path: Path) -> None:
+    """A colour image or confidence map that is not the depth map's size stops fusion with the
+    frame's name (the flat pixel indices would otherwise read the wrong pixels)."""
+    height, width = box_room.SIZE
+    for what in ("colour", "confidence"):
+        frames = exact_frames()
+        maps = frames[3].read()
+        cut = {"depth": maps.depth, "confidence": maps.confidence, "colour": maps.colour}
+        cut[what] = cut[what][:-1]
+        frames[3].read = lambda c=cut: FrameMaps(c["depth"], c["confidence"], c["colour"])
+        message = f"000003: {what} {width}x{height - 1} and depth {width}x{height} differ"
+        with pytest.raises(ValueError, match=message):
+            fuse(frames, tmp_path / "fused.ply")
+        assert not (tmp_path / "fused.ply").exists()
+
+
 def done_scan(root: Path, convention: str, axes: str, wrong: int | None = None) -> Path:
     """A ScanNet-style folder of the box room with poses in ``convention`` and ``axes``, and in
     ``root/out`` the files of a finished scan with exact depth (frame ``wrong``: x 1.3)."""
