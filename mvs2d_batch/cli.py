@@ -13,6 +13,7 @@ from tqdm import tqdm
 from mvs2d_batch.plan import plan
 from mvs2d_batch.run import RequestOptions, run
 from mvs2d_client.cli import request_options
+from mvs2d_client.option_types import share, whole_number
 from mvs2d_client.scale import parse_unit_scale
 from mvs2d_client.scene import AXES, POSE_CONVENTIONS
 from mvs2d_contract.runtime import PRECISIONS, PROVIDERS
@@ -36,17 +37,20 @@ def build_parser() -> argparse.ArgumentParser:
         "--unit-scale", type=parse_unit_scale, help="metres per pose unit, or auto (COLMAP)"
     )
     parser.add_argument("--images", type=Path, help="image folder of a COLMAP model")
-    parser.add_argument("--references", type=int, default=2)
+    parser.add_argument("--references", type=whole_number(1), default=2)
     parser.add_argument("--model", type=Path, default=BUNDLED_MODEL)
     parser.add_argument("--address", help="a Ray cluster to join (default: start Ray locally)")
-    parser.add_argument("--replicas", type=int, default=1, help="engines (Ray actors)")
+    parser.add_argument("--replicas", type=whole_number(1), default=1, help="engines (Ray actors)")
     parser.add_argument(
-        "--threads", type=int, default=max(1, (os.cpu_count() or 2)), help="per engine"
+        "--threads",
+        type=whole_number(0),
+        default=max(1, (os.cpu_count() or 2)),
+        help="per engine (0: one per core)",
     )
     parser.add_argument("--provider", default="auto", choices=("auto", *PROVIDERS))
     parser.add_argument("--precision", default="auto", choices=("auto", *PRECISIONS))
     parser.add_argument(
-        "--min-confidence", type=float, default=0.0, help="PLY points below are left out"
+        "--min-confidence", type=share, default=0.0, help="PLY points below are left out"
     )
     return parser
 

@@ -24,7 +24,7 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="MVS2D_")
 
     host: str = "127.0.0.1"
-    port: int = 8000
+    port: int = Field(8000, ge=0, le=65535, description="0: any free port")
     model: Path = Field(BUNDLED_MODEL, description="ONNX model file (default: the bundled one)")
     threads: int = Field(0, ge=0, description="onnxruntime intra-op threads; 0 = one per core")
     queue_size: int = Field(8, ge=1, description="requests waiting for inference before 503")

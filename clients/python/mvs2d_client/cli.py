@@ -14,6 +14,7 @@ from mvs2d_client.colmap import depths_in_view
 from mvs2d_client.errors import MVS2DError
 from mvs2d_client.fusion import FusionSettings
 from mvs2d_client.mesh import MeshSettings
+from mvs2d_client.option_types import positive_number, share, whole_number
 from mvs2d_client.scale import UnitScale, auto_unit_scale, given_unit_scale, parse_unit_scale
 from mvs2d_client.scan_command import scan_command
 from mvs2d_client.scene import AXES, POSE_CONVENTIONS, opencv_world_to_camera
@@ -162,10 +163,16 @@ def _connection_options(with_defaults: bool) -> argparse.ArgumentParser:
         help=f"service URL (default: $MVS2D_SERVER, else {LOCAL_SERVER})",
     )
     options.add_argument(
-        "--timeout", type=float, default=default(300.0), help="seconds per request (default 300)"
+        "--timeout",
+        type=positive_number,
+        default=default(300.0),
+        help="seconds per request (default 300)",
     )
     options.add_argument(
-        "--retries", type=int, default=default(3), help="retries of 503s and connection errors"
+        "--retries",
+        type=whole_number(0),
+        default=default(3),
+        help="retries of 503s and connection errors",
     )
     return options
 
@@ -240,16 +247,20 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         help="ground-truth depth maps <frame>.png, 16-bit metric mm, for --eval (default FOLDER/depth)",
     )
-    scan.add_argument("--references", type=int, default=2, help="references per frame")
-    scan.add_argument("--concurrency", type=int, default=2)
+    scan.add_argument("--references", type=whole_number(1), default=2, help="references per frame")
     scan.add_argument(
-        "--min-confidence", type=float, default=0.0, help="PLY points below are left out"
+        "--concurrency", type=whole_number(1), default=2, help="requests in flight at once"
+    )
+    scan.add_argument(
+        "--min-confidence", type=share, default=0.0, help="PLY points below are left out"
     )
     scan.add_argument(
         "--eval", action="store_true", help="metrics against depth/*.png where present"
     )
-    scan.add_argument("--min-depth", type=float, default=0.3)
-    scan.add_argument("--max-depth", type=float, default=10.0)
+    scan.add_argument(
+        "--min-depth", type=positive_number, default=0.3, help="--eval's range (metres)"
+    )
+    scan.add_argument("--max-depth", type=positive_number, default=10.0)
     scan.add_argument("--axes", default="opencv", choices=AXES, help="camera axes of the poses")
     fusion = scan.add_argument_group("fusion (docs/fusion.md)")
     defaults, mesh_defaults = FusionSettings(), MeshSettings()
@@ -257,35 +268,41 @@ def build_parser() -> argparse.ArgumentParser:
     fusion.add_argument(
         "--mesh", action="store_true", help="also write OUT/mesh.ply (TSDF; the mesh extra)"
     )
-    fusion.add_argument("--fuse-neighbours", type=int, default=defaults.neighbours)
+    fusion.add_argument("--fuse-neighbours", type=whole_number(1), default=defaults.neighbours)
     fusion.add_argument(
-        "--fuse-agree", type=int, default=defaults.min_agreeing, help="neighbours that must agree"
+        "--fuse-agree",
+        type=whole_number(1),
+        default=defaults.min_agreeing,
+        help="neighbours that must agree",
     )
     fusion.add_argument(
         "--fuse-depth-error",
-        type=float,
+        type=positive_number,
         default=defaults.max_relative_depth,
         help="relative depth difference for agreement",
     )
     fusion.add_argument(
         "--fuse-pixel-error",
-        type=float,
+        type=positive_number,
         default=defaults.max_pixel_error,
         help="reprojection distance (pixels) for agreement",
     )
-    fusion.add_argument("--fuse-min-confidence", type=float, default=defaults.min_confidence)
+    fusion.add_argument("--fuse-min-confidence", type=share, default=defaults.min_confidence)
     fusion.add_argument(
-        "--mesh-voxel", type=float, default=mesh_defaults.voxel_m, help="TSDF voxel (metres)"
+        "--mesh-voxel",
+        type=positive_number,
+        default=mesh_defaults.voxel_m,
+        help="TSDF voxel (metres)",
     )
     fusion.add_argument(
         "--mesh-truncation",
-        type=float,
+        type=positive_number,
         default=mesh_defaults.truncation_m,
         help="TSDF truncation (metres)",
     )
     fusion.add_argument(
         "--mesh-max-depth",
-        type=float,
+        type=positive_number,
         default=mesh_defaults.max_depth_m,
         help="depths beyond (metres) are not integrated",
     )

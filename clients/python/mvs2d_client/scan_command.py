@@ -34,7 +34,12 @@ def scan_command(args: argparse.Namespace) -> int:
         raise UsageError(
             f"--eval: no ground-truth depth maps <frame>.png in {args.depths or Path(args.folder) / 'depth'}"
         )
-    mesh = _mesh_or_none(args, scene)  # before any frame is sent: Open3D may be missing
+    if args.eval and args.min_depth >= args.max_depth:
+        raise UsageError(
+            f"--min-depth {args.min_depth:g} must be under --max-depth {args.max_depth:g}"
+        )
+    fusion = _fusion_settings(args)  # before any frame is sent, as the mesh:
+    mesh = _mesh_or_none(args, scene)  # Open3D may be missing
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} is a file; give a folder (made if missing)")
@@ -128,7 +133,7 @@ def scan_command(args: argparse.Namespace) -> int:
         else:
             print("--eval: no new frame with ground-truth depth")
     if args.fuse or args.mesh:
-        _fuse_scan(args, scene, out, mesh)
+        _fuse_scan(args, scene, out, fusion, mesh)
     return 1 if failed else 0
 
 
@@ -144,23 +149,42 @@ def _mesh_or_none(args: argparse.Namespace, scene: Scene) -> TsdfMesh | None:
     """The TSDF volume ``--mesh`` integrates into; a :class:`UsageError` without Open3D."""
     if not args.mesh:
         return None
-    settings = MeshSettings(args.mesh_voxel, args.mesh_truncation, args.mesh_max_depth)
+    try:
+        settings = MeshSettings(args.mesh_voxel, args.mesh_truncation, args.mesh_max_depth)
+    except ValueError as err:
+        raise UsageError(
+            f"{err} (--mesh-voxel {args.mesh_voxel:g}, --mesh-truncation {args.mesh_truncation:g})"
+        ) from None
     try:
         return TsdfMesh(settings, scene.metres_per_unit())
     except ImportError as err:
         raise UsageError(str(err)) from None
 
 
-def _fuse_scan(args: argparse.Namespace, scene: Scene, out: Path, mesh: TsdfMesh | None) -> None:
+def _fusion_settings(args: argparse.Namespace) -> FusionSettings:
+    """The --fuse-* options; a :class:`UsageError` where they do not fit together."""
+    try:
+        return FusionSettings(
+            neighbours=args.fuse_neighbours,
+            min_agreeing=args.fuse_agree,
+            max_relative_depth=args.fuse_depth_error,
+            max_pixel_error=args.fuse_pixel_error,
+            min_confidence=args.fuse_min_confidence,
+            window=max(FusionSettings.window, args.fuse_neighbours + 1),
+        )
+    except ValueError as err:  # min_agreeing > neighbours: the other fields are checked by type
+        raise UsageError(f"{err}: --fuse-agree is over --fuse-neighbours") from None
+
+
+def _fuse_scan(
+    args: argparse.Namespace,
+    scene: Scene,
+    out: Path,
+    settings: FusionSettings,
+    mesh: TsdfMesh | None,
+) -> None:
     """``--fuse`` / ``--mesh``: OUT/fused.ply (and, with ``mesh``, OUT/mesh.ply) from the depth
     files in OUT."""
-    settings = FusionSettings(
-        neighbours=args.fuse_neighbours,
-        min_agreeing=args.fuse_agree,
-        max_relative_depth=args.fuse_depth_error,
-        max_pixel_error=args.fuse_pixel_error,
-        min_confidence=args.fuse_min_confidence,
-    )
     frames, missing = scan_outputs.fusion_frames(scene, out, args.axes)
     if not frames:
         raise MVS2DError(f"--fuse: no frame of {args.folder} is done in {out}")

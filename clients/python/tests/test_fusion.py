@@ -214,6 +214,44 @@ def test_scan_mesh_without_open3d_stops_before_any_frame(tmp_path: Path, capsys)
     assert not out.exists()
 
 
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (
+            ["--fuse", "--fuse-agree", "5"],
+            "fusion: need 1 <= min_agreeing (5) <= neighbours (4): --fuse-agree is over "
+            "--fuse-neighbours",
+        ),
+        (
+            ["--mesh", "--mesh-voxel", "0.1", "--mesh-truncation", "0.05"],
+            "mesh: need 0 < voxel size < truncation distance (--mesh-voxel 0.1, "
+            "--mesh-truncation 0.05)",
+        ),
+        (["--eval", "--min-depth", "5", "--max-depth", "2"], "--min-depth 5 must be under"),
+    ],
+)
+def test_options_that_do_not_fit_together_stop_before_any_frame(
+    tmp_path: Path, capsys, options: list[str], message: str
+) -> None:
+    """Each option is in range, together they are not: exit 2 before the scan starts (nothing
+    listens at the URL, and OUT is not made)."""
+    out = tmp_path / "out"
+    args = ["--server", "http://127.0.0.1:9", "--retries", "0", "scan", str(EXAMPLE)]
+    assert main([*args, "--out", str(out), "--pose-convention", "camera_to_world", *options]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_more_neighbours_than_the_default_window(tmp_path: Path, capsys) -> None:
+    """--fuse-neighbours 9 (over the 8 frames' maps fusion keeps by default) fuses: the window
+    grows with it."""
+    folder = done_scan(tmp_path / "room", "camera_to_world", "opencv")
+    args = ["--server", "http://127.0.0.1:9", "scan", str(folder), "--out", str(folder / "out")]
+    options = ["--pose-convention", "camera_to_world", "--fuse", "--fuse-neighbours", "9"]
+    assert main([*args, *options]) == 0
+    assert "of 9 neighbours" in capsys.readouterr().out
+
+
 def test_scan_out_that_is_a_file_is_refused(tmp_path: Path, capsys) -> None:
     (tmp_path / "out").write_text("not a folder")
     args = ["--server", "http://127.0.0.1:9", "scan", str(EXAMPLE), "--out", str(tmp_path / "out")]

@@ -119,6 +119,39 @@ def test_resuming_with_other_settings_says_so(server, tmp_path: Path, capsys) ->
     assert "warning" not in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    ("option", "value", "message"),
+    [
+        ("--references", "0", "expected a whole number >= 1, got 0"),
+        ("--references", "two", "expected a whole number, got 'two'"),
+        ("--concurrency", "0", "expected a whole number >= 1, got 0"),
+        ("--min-confidence", "1.5", "expected a number in [0, 1], got '1.5'"),
+        ("--min-depth", "-1", "expected a number > 0, got '-1'"),
+        ("--fuse-neighbours", "0", "expected a whole number >= 1, got 0"),
+        ("--fuse-agree", "0", "expected a whole number >= 1, got 0"),
+        ("--fuse-depth-error", "0", "expected a number > 0, got '0'"),
+        ("--fuse-pixel-error", "nan", "expected a finite number, got 'nan'"),
+        ("--fuse-min-confidence", "-0.1", "expected a number in [0, 1], got '-0.1'"),
+        ("--mesh-voxel", "inf", "expected a finite number, got 'inf'"),
+        ("--mesh-truncation", "0", "expected a number > 0, got '0'"),
+        ("--mesh-max-depth", "-3", "expected a number > 0, got '-3'"),
+        ("--timeout", "0", "expected a number > 0, got '0'"),
+        ("--retries", "-1", "expected a whole number >= 0, got -1"),
+    ],
+)
+def test_numbers_out_of_range_are_usage_errors(
+    option: str, value: str, message: str, capsys
+) -> None:
+    """Before any request: exit 2 naming the option and its range (they failed every frame, or
+    only after the scan, or never)."""
+    from mvs2d_client.cli import build_parser
+
+    with pytest.raises(SystemExit) as exit_info:
+        build_parser().parse_args(["scan", "f", "--out", "o", option, value])
+    assert exit_info.value.code == 2
+    assert f"argument {option}: {message}" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("text", ["288", "288x", "x384", "288x384.5", "288x384x2", "288*384"])
 def test_a_malformed_working_resolution_is_a_usage_error(text: str, capsys) -> None:
     from mvs2d_client.cli import build_parser
