@@ -47,8 +47,10 @@ class FusionSettings:
                 f"fusion: need 1 <= min_agreeing ({self.min_agreeing}) <= neighbours "
                 f"({self.neighbours})"
             )
-        if self.max_relative_depth <= 0 or self.max_pixel_error <= 0:
+        if not (self.max_relative_depth > 0 and self.max_pixel_error > 0):
             raise ValueError("fusion: the depth and pixel thresholds must be > 0")
+        if not 0 <= self.min_confidence <= 1:
+            raise ValueError(f"fusion: min_confidence must be in [0, 1], got {self.min_confidence}")
         if self.window < self.neighbours + 1:
             raise ValueError(f"fusion: window ({self.window}) must hold a frame and its neighbours")
 

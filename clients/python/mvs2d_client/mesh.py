@@ -24,6 +24,8 @@ class MeshSettings:
     def __post_init__(self) -> None:
         if not 0 < self.voxel_m < self.truncation_m:
             raise ValueError("mesh: need 0 < voxel size < truncation distance")
+        if not self.max_depth_m > 0:
+            raise ValueError(f"mesh: the maximum depth must be > 0, got {self.max_depth_m}")
 
 
 def _open3d():

@@ -86,6 +86,14 @@ def test_fusion_settings_are_checked() -> None:
         FusionSettings(neighbours=2, min_agreeing=3)
     with pytest.raises(ValueError, match="window"):
         FusionSettings(neighbours=4, window=3)
+    with pytest.raises(ValueError, match="thresholds must be > 0"):
+        FusionSettings(max_pixel_error=float("nan"))
+    with pytest.raises(ValueError, match=r"min_confidence must be in \[0, 1\], got 1.5"):
+        FusionSettings(min_confidence=1.5)
+    from mvs2d_client.mesh import MeshSettings
+
+    with pytest.raises(ValueError, match="maximum depth must be > 0, got 0"):
+        MeshSettings(max_depth_m=0)
 
 
 def test_maps_of_another_size_are_refused_naming_the_frame(tmp_path: Path) -> None:
