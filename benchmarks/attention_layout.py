@@ -34,7 +34,7 @@ from reference_cache import frame_query, seconds_per_frame  # noqa: E402
 from model_export.attention import HYPOTHESES_PER_CHUNK, EpipolarAttention  # noqa: E402
 from model_export.checkpoint import load_checkpoint, read_checkpoint_metadata  # noqa: E402
 from model_export.export import export_onnx, model_metadata  # noqa: E402
-from model_export.working_resolution import parse_sizes  # noqa: E402
+from mvs2d_contract.onnx_io import parse_sizes  # noqa: E402
 from service.engine import DepthEngine, EngineOptions  # noqa: E402
 
 BUNDLED_CHECKPOINT = ROOT / "checkpoints" / "mvs2d_scannet_synthetic.fp16.safetensors"

@@ -8,6 +8,7 @@ median scaling over pixels whose ground truth is inside the model's depth range.
 
 import argparse
 import json
+import math
 import sys
 import zlib
 from collections.abc import Callable, Iterator
@@ -28,7 +29,7 @@ from model_export.mvs2d import MVS2D, inverse_depth_range
 from model_export.official import load_official_checkpoint
 from model_export.plane_sweep import plane_sweep_depth
 from mvs2d_contract import POSE_CONVENTIONS, ContractError, scale_intrinsics, to_world_to_camera
-from mvs2d_contract.onnx_io import ModelMetadata, graph_feed, load_model
+from mvs2d_contract.onnx_io import ModelMetadata, graph_feed, load_model, parse_sizes
 from mvs2d_contract.rotation_refinement import refined_poses
 from mvs2d_contract.runtime import (
     ExecutionPath,
@@ -79,6 +80,18 @@ def rendered_samples(dataset: SyntheticDataset, prefix: str) -> Iterator[Sample]
             s["depths"][0].numpy(),
             SCENE_KINDS[int(s["kind"])],
         )
+
+
+def scannet_folder_problem(folder: Path, frames: list[int]) -> str | None:
+    """What :func:`scannet_folder` would miss in ``folder`` for ``frames`` (source first), or
+    None: checked before any model runs."""
+    needed = [folder / "intrinsics.txt", folder / "depth" / f"{frames[0]:06d}.png"]
+    for frame in frames:
+        needed += [folder / "rgb" / f"{frame:06d}.jpg", folder / "pose" / f"{frame:06d}.txt"]
+    missing = [str(path.relative_to(folder)) for path in needed if not path.is_file()]
+    if missing:
+        return f"{folder}: no {', '.join(missing)} (a ScanNet-style folder: rgb/, depth/, pose/, intrinsics.txt)"
+    return None
 
 
 def scannet_folder(
@@ -271,12 +284,15 @@ def format_table(rows: list[tuple[str, str, dict[str, float]]]) -> str:
 
 def _resolutions(text: str) -> list[tuple[int, int]]:
     try:
-        sizes = [tuple(int(v) for v in item.split("x")) for item in text.split(",")]
-    except ValueError:
-        sizes = []
-    if not sizes or any(len(s) != 2 or min(s) <= 0 for s in sizes):
-        raise argparse.ArgumentTypeError(f"expected HxW[,HxW...], got {text!r}")
-    return sizes
+        return parse_sizes(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected HxW[,HxW...]: {err}") from None
+
+
+def _scene_count(text: str) -> int:
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
+    return int(text)
 
 
 def _pose_noise(text: str) -> tuple[float, float]:
@@ -284,8 +300,8 @@ def _pose_noise(text: str) -> tuple[float, float]:
         degrees, metres = (float(v) for v in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected DEG,METRES, got {text!r}") from None
-    if degrees < 0 or metres < 0:
-        raise argparse.ArgumentTypeError(f"pose noise must be >= 0, got {text!r}")
+    if not (0 <= degrees < math.inf and 0 <= metres < math.inf):
+        raise argparse.ArgumentTypeError(f"pose noise must be finite and >= 0, got {text!r}")
     if degrees == metres == 0:
         raise argparse.ArgumentTypeError("pose noise 0,0 is the clean row, which is always there")
     return degrees, metres
@@ -368,7 +384,7 @@ def main(argv: list[str] | None = None) -> int:
         "service's refine_rotations), rows named 'NAME, rotations refined'",
     )
     parser.add_argument(
-        "--synthetic", type=int, default=0, metavar="N", help="first N test-split scenes"
+        "--synthetic", type=_scene_count, default=0, metavar="N", help="first N test-split scenes"
     )
     parser.add_argument(
         "--scannet",
@@ -428,6 +444,17 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--json", type=Path, help="write the results here too")
     args = parser.parse_args(argv)
+    if args.size:
+        try:
+            parse_sizes("x".join(str(v) for v in args.size))
+        except ValueError as err:
+            parser.error(f"--size: {err}")
+    if len(args.frames) < 2:
+        parser.error("--frames: a source and at least one reference")
+    for folder in args.scannet:
+        problem = scannet_folder_problem(folder, args.frames)
+        if problem:
+            parser.error(f"--scannet {problem}")
 
     methods: list[Method] = []
     for spec in args.checkpoint:

@@ -33,6 +33,7 @@ from mvs2d_contract.onnx_io import (
     map_outputs,
     matching_logits_name,
     output_names,
+    parse_sizes,
     reference_keys_name,
     sampling_names,
 )
@@ -316,13 +317,15 @@ def main(argv: list[str] | None = None) -> int:
         help="store weights as fp16 (half the file; computes in fp32)",
     )
     args = parser.parse_args(argv)
+    from model_export.evaluation import scannet_folder_problem
+    from model_export.validation import VALIDATION_FRAMES
+
     for folder in args.validation_frames:
-        if not all((folder / kind).is_dir() for kind in ("rgb", "depth", "pose")):
-            parser.error(f"--validation-frames {folder}: not a folder with rgb/, depth/, pose/")
+        problem = scannet_folder_problem(folder, list(VALIDATION_FRAMES))
+        if problem:
+            parser.error(f"--validation-frames {problem}")
     candidates = []
     if args.working_resolutions:
-        from model_export.working_resolution import parse_sizes
-
         try:
             candidates = parse_sizes(args.working_resolutions)
         except ValueError as err:

@@ -29,6 +29,9 @@ from model_export.training.datasets import VALIDATION_SEED_BASE
 from mvs2d_contract.onnx_io import ModelMetadata, read_metadata
 from mvs2d_contract.runtime import ExecutionPath, unavailable_reason
 
+VALIDATION_FRAMES = (2, 3, 4)
+"""The frames of a ScanNet-style validation folder: source, then references."""
+
 REDUCED_PATHS = {
     "none": (ExecutionPath("openvino", "bf16"),),
     "int8": (ExecutionPath("cpu", "int8"), ExecutionPath("openvino", "int8")),
@@ -87,9 +90,10 @@ def rendered_validation(
     data = {}
     if scenes:
         data[f"{label} ({scenes}) at {size[0]}x{size[1]}"] = lambda: rendered(scenes, size)
+    source, *references = VALIDATION_FRAMES
     for folder in frames:
         data[f"{folder.name} at {size[0]}x{size[1]}"] = lambda folder=folder: scannet_folder(
-            folder, 2, [3, 4]
+            folder, source, references
         )
     return data
 

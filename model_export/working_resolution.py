@@ -129,17 +129,3 @@ def record_working_resolution(
     record = choose_working_resolution(model, candidates, scenes, frames)
     write_metadata(model, working_resolution=record)
     return record
-
-
-def parse_sizes(text: str) -> list[tuple[int, int]]:
-    """``"192x256,480x640"`` -> [(192, 256), (480, 640)]; raises ValueError naming a bad one."""
-    sizes = []
-    for part in text.split(","):
-        try:
-            height, width = (int(v) for v in part.strip().split("x"))
-        except ValueError:
-            raise ValueError(f"{part.strip()!r} is not HxW") from None
-        if height % 32 or width % 32 or min(height, width) < 64:
-            raise ValueError(f"{part.strip()}: sides must be multiples of 32, at least 64")
-        sizes.append((height, width))
-    return sizes

@@ -54,9 +54,36 @@ OPTIONAL_PROPS = ("working_resolution", "sampling_offsets")
 """Metadata keys an older file may lack: ``working_resolution`` (absent: empty) and, in format 3,
 ``sampling_offsets`` (absent: the line alone at every stage)."""
 SIZE_MULTIPLE = 32
+MIN_SIDE = 64
+"""Smallest working side: the 1/32 feature map must be at least 2 pixels wide."""
 MAX_SIDE = 2048
 """The largest working-resolution side (pixels) a model is run at; the exporter sizes the
 attention's layout for it (``model_export.attention.similarity_fits``)."""
+
+
+def side_problem(name: str, value: int) -> str | None:
+    """Why ``value`` pixels cannot be a working side (``name``: height or width), or None."""
+    if value % SIZE_MULTIPLE or not MIN_SIDE <= value <= MAX_SIDE:
+        return f"{name} {value} must be a multiple of {SIZE_MULTIPLE} in [{MIN_SIDE}, {MAX_SIDE}]"
+    return None
+
+
+def parse_sizes(text: str) -> list[tuple[int, int]]:
+    """``"192x256,480x640"`` -> [(192, 256), (480, 640)] working sizes (H, W); raises ValueError
+    naming the first that is not HxW or breaks :func:`side_problem`."""
+    sizes = []
+    for part in (item.strip() for item in text.split(",")):
+        try:
+            height, width = (int(v) for v in part.lower().split("x"))
+        except ValueError:
+            raise ValueError(f"{part!r} is not HxW") from None
+        for problem in (side_problem("height", height), side_problem("width", width)):
+            if problem:
+                raise ValueError(f"{part}: {problem}")
+        sizes.append((height, width))
+    return sizes
+
+
 IMAGE_INPUTS: dict[str, int] = {"source": 4, "references": 5}
 """Image input name -> rank."""
 REQUIRED_OUTPUTS: tuple[str, ...] = ("depth", "confidence")

@@ -9,11 +9,7 @@ import cv2
 import numpy as np
 
 from mvs2d_contract import InputError
-from mvs2d_contract.onnx_io import MAX_SIDE, SIZE_MULTIPLE
-
-MIN_SIDE = 64
-"""Smallest working side: the 1/32 feature map must be at least 2 pixels wide."""
-
+from mvs2d_contract.onnx_io import MAX_SIDE, MIN_SIDE, SIZE_MULTIPLE, side_problem
 
 PIXEL_RANGES = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}
 """Integer pixel types and the value that stands for 1.0; float images are already in [0, 1]."""
@@ -83,11 +79,9 @@ def check_working_resolution(size: tuple[int, int] | list[int]) -> tuple[int, in
     if len(values) != 2 or not all(isinstance(v, int | np.integer) for v in values):
         raise InputError("working_resolution", f"expected [height, width] integers, got {size!r}")
     for name, v in zip(("height", "width"), values, strict=True):
-        if v % SIZE_MULTIPLE or not MIN_SIDE <= v <= MAX_SIDE:
-            raise InputError(
-                "working_resolution",
-                f"{name} {v} must be a multiple of {SIZE_MULTIPLE} in [{MIN_SIDE}, {MAX_SIDE}]",
-            )
+        problem = side_problem(name, int(v))
+        if problem:
+            raise InputError("working_resolution", problem)
     return int(values[0]), int(values[1])
 
 

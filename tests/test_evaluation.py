@@ -63,7 +63,7 @@ def test_eval_runs_an_exported_model_on_an_execution_path(tmp_path: Path, capsys
     # the bundled model (v2.1) on its sample scene: AbsRel 0.045 at its training size (the default here)
     assert abs(json.loads(out.read_text())[0]["abs_rel"] - 0.0450) < 0.002
     with pytest.raises(SystemExit) as stopped:
-        eval_main(["--onnx", f"bundled={BUNDLED_MODEL}@cpu/bf16", "--scannet", str(EXAMPLE)])
+        eval_main([*args[2:], "--onnx", f"bundled={BUNDLED_MODEL}@cpu/bf16"])
     assert stopped.value.code == 2
     assert "bf16 runs on the openvino provider only" in capsys.readouterr().err
 
@@ -99,15 +99,49 @@ def test_eval_pan_adds_rows_on_the_same_scenes_with_panning_references(
     tmp_path: Path, capsys
 ) -> None:
     out = tmp_path / "results.json"
-    args = ["--plane-sweep", "--synthetic", "2", "--size", "48", "64", "--by-kind"]
+    args = ["--plane-sweep", "--synthetic", "2", "--size", "64", "96", "--by-kind"]
     assert eval_main([*args, "--pan", "12", "--json", str(out)]) == 0
     rows = {r["data"]: r["abs_rel"] for r in json.loads(out.read_text())}
-    panned = "synthetic test, references panned 12 deg (2) at 48x64"
-    assert {"synthetic test (2) at 48x64", panned} <= set(rows)
-    assert rows[panned] != rows["synthetic test (2) at 48x64"]
+    panned = "synthetic test, references panned 12 deg (2) at 64x96"
+    assert {"synthetic test (2) at 64x96", panned} <= set(rows)
+    assert rows[panned] != rows["synthetic test (2) at 64x96"]
     assert any(d.startswith("synthetic test, references panned 12 deg, ") for d in rows)
     for bad in ("16", "-1", "wide"):
         with pytest.raises(SystemExit) as stopped:
             eval_main([*args, "--pan", bad])
         assert stopped.value.code == 2
         assert f"--pan: expected degrees, got {bad!r}" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (["--synthetic", "-3"], "argument --synthetic: expected a whole number >= 0, got '-3'"),
+        (
+            ["--synthetic", "1", "--resolutions", "64x96,100x128"],
+            "100x128: height 100 must be a multiple of 32 in [64, 2048]",
+        ),
+        (["--synthetic", "1", "--size", "64", "4096"], "--size: 64x4096: width 4096 must be"),
+        (["--synthetic", "1", "--pose-noise", "nan,0"], "pose noise must be finite and >= 0"),
+        (["--synthetic", "1", "--frames", "2"], "--frames: a source and at least one reference"),
+    ],
+)
+def test_eval_refuses_what_it_cannot_run_before_any_scene(
+    options: list[str], message: str, capsys, tmp_path: Path
+) -> None:
+    """Each was a traceback (or NaN rows) after the first methods had run."""
+    with pytest.raises(SystemExit) as stopped:
+        eval_main(["--plane-sweep", *options])
+    assert stopped.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_eval_names_what_a_scannet_folder_lacks(tmp_path: Path, capsys) -> None:
+    (tmp_path / "rgb").mkdir()
+    (tmp_path / "rgb" / "000002.jpg").write_bytes(b"")
+    with pytest.raises(SystemExit) as stopped:
+        eval_main(["--plane-sweep", "--scannet", str(tmp_path), "--frames", "2", "3"])
+    assert stopped.value.code == 2
+    err = capsys.readouterr().err
+    assert f"--scannet {tmp_path}: no intrinsics.txt, depth/000002.png, pose/000002.txt," in err
+    assert "rgb/000002.jpg" not in err.split("no ")[1].split(" (")[0]

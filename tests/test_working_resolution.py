@@ -11,12 +11,11 @@ import pytest
 from model_export.working_resolution import (
     latency_request,
     near_limit,
-    parse_sizes,
     pick_default,
     record_working_resolution,
 )
 from mvs2d_contract import ContractError
-from mvs2d_contract.onnx_io import ModelMetadata
+from mvs2d_contract.onnx_io import ModelMetadata, parse_sizes
 from service.engine import DepthEngine, EngineOptions
 
 
@@ -47,8 +46,12 @@ def test_sizes_parse_or_say_which_is_wrong() -> None:
     assert parse_sizes("192x256, 480x640") == [(192, 256), (480, 640)]
     with pytest.raises(ValueError, match="'192by256' is not HxW"):
         parse_sizes("192by256")
-    with pytest.raises(ValueError, match="200x256: sides must be multiples of 32"):
+    with pytest.raises(
+        ValueError, match=r"200x256: height 200 must be a multiple of 32 in \[64, 2048\]"
+    ):
         parse_sizes("200x256")
+    with pytest.raises(ValueError, match=r"192x4096: width 4096 must be a multiple of 32 in"):
+        parse_sizes("192x4096")
 
 
 def test_the_recorded_default_is_what_a_request_runs_at(exported_models, tmp_path: Path) -> None:
@@ -83,7 +86,10 @@ def test_a_bad_recorded_default_is_refused_and_an_older_file_has_none(exported_m
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        (["--working-resolutions", "200x256"], "--working-resolutions: 200x256: sides must be"),
+        (
+            ["--working-resolutions", "200x256"],
+            "--working-resolutions: 200x256: height 200 must be a multiple of 32",
+        ),
         (
             ["--working-resolutions", "192x256", "--validation-scenes", "0"],
             "--working-resolutions needs validation data",
