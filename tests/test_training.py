@@ -115,6 +115,41 @@ def test_config_file_and_flags(tmp_path: Path) -> None:
         load_train_config(path, {})
 
 
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--batch-size", "0"], "batch_size must be a whole number >= 1, got 0"),
+        (["--views", "1"], "views must be a whole number >= 2, got 1"),
+        (["--validate-every", "0"], "validate_every must be a whole number >= 1, got 0"),
+        (["--learning-rate", "nan"], "learning_rate must be finite and > 0, got nan"),
+        (["--min-lr-ratio", "1.5"], "min_lr_ratio must be in [0, 1], got 1.5"),
+        (["--height", "100"], "height 100 must be a multiple of 32 in [64, 2048]"),
+        (["--precision", "fp8"], "precision must be one of ('fp32', 'bf16', 'auto'), got 'fp8'"),
+        (["--variant", "nope"], "unknown variant 'nope'"),
+        (["--config", "missing.toml"], "No such file or directory: 'missing.toml'"),
+    ],
+)
+def test_settings_that_cannot_train_are_usage_errors(
+    flags: list[str], message: str, capsys
+) -> None:
+    """Exit 2 with the setting named, before any scene is rendered (each was a traceback, some
+    only after the first step or at the first validation)."""
+    from model_export.training.cli import main
+
+    with pytest.raises(SystemExit) as stopped:
+        main([*flags, "--out-dir", "never-made"])
+    assert stopped.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not Path("never-made").exists()
+
+
+def test_a_whole_number_setting_in_a_file_must_be_one(tmp_path: Path) -> None:
+    path = tmp_path / "run.toml"
+    path.write_text("steps = 1000.0\n")
+    with pytest.raises(ValueError, match="steps must be a whole number >= 0, got 1000.0"):
+        load_train_config(path, {})
+
+
 def test_a_boolean_flag_reads_true_and_false(capsys) -> None:
     from model_export.training.cli import main
 

@@ -2,6 +2,7 @@
 
 import argparse
 import logging
+import tomllib
 from dataclasses import fields
 from pathlib import Path
 
@@ -44,7 +45,10 @@ def main(argv: list[str] | None = None) -> int:
         args.pop("stop_at"),
     )
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
-    config = load_train_config(config_path, args)
+    try:
+        config = load_train_config(config_path, args)
+    except (ValueError, TypeError, OSError, tomllib.TOMLDecodeError) as err:
+        parser.error(str(err))
     if snapshot_path is not None:
         step = snapshot(Path(config.out_dir), snapshot_path)
         print(f"wrote {snapshot_path} (step {step})")

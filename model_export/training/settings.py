@@ -5,9 +5,25 @@ import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+from model_export.config import get_config
 from model_export.data.synthetic import Framing
+from mvs2d_contract.onnx_io import side_problem
 
 LR_SCHEDULES = ("constant", "cosine")
+PRECISIONS = ("fp32", "bf16", "auto")
+LEAST_COUNTS = {
+    "steps": 0,
+    "batch_size": 1,
+    "warmup_steps": 0,
+    "views": 2,
+    "num_workers": 0,
+    "log_every": 1,
+    "validate_every": 1,
+    "checkpoint_every": 1,
+    "validation_samples": 1,
+    "scene_pool": 0,
+}
+"""The whole-number settings and the least value each takes (a source and a reference: 2 views)."""
 
 
 @dataclass(frozen=True)
@@ -66,10 +82,25 @@ class TrainConfig:
                 raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
         if self.init_partial and not self.init_checkpoint:
             raise ValueError("init_partial needs an init_checkpoint")
+        get_config(self.variant)  # refuses an unknown variant, naming the known ones
+        for name, least in LEAST_COUNTS.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"{name} must be a whole number >= {least}, got {value!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
-        if self.pose_noise_degrees < 0 or self.pose_noise_metres < 0:
-            raise ValueError("pose noise must be >= 0")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
+        if not 0 < self.learning_rate < math.inf:
+            raise ValueError(f"learning_rate must be finite and > 0, got {self.learning_rate!r}")
+        if not 0 <= self.min_lr_ratio <= 1:
+            raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio!r}")
+        if not (0 <= self.pose_noise_degrees < math.inf and 0 <= self.pose_noise_metres < math.inf):
+            raise ValueError("pose noise must be finite and >= 0")
+        for name in ("height", "width"):
+            problem = side_problem(name, getattr(self, name))
+            if problem:
+                raise ValueError(problem)
         for framing in training_framings(self):  # refuses a malformed list
             if framing.size[0] % 32 or framing.size[1] % 32:
                 raise ValueError(f"framing {framing}: the network takes multiples of 32")
