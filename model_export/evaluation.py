@@ -102,15 +102,21 @@ def scannet_folder(
     frames = [source, *references]
     images = []
     for frame in frames:
-        bgr = cv2.imread(str(folder / "rgb" / f"{frame:06d}.jpg"), cv2.IMREAD_COLOR)
+        path = folder / "rgb" / f"{frame:06d}.jpg"
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
-            raise FileNotFoundError(folder / "rgb" / f"{frame:06d}.jpg")
+            raise (
+                ValueError(f"{path}: not an image") if path.is_file() else FileNotFoundError(path)
+            )
         images.append(
             torch.from_numpy(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)).permute(2, 0, 1).float() / 255
         )
     poses = np.stack([np.loadtxt(folder / "pose" / f"{frame:06d}.txt") for frame in frames])
     k = np.loadtxt(folder / "intrinsics.txt")[:3, :3]
-    depth_mm = cv2.imread(str(folder / "depth" / f"{source:06d}.png"), cv2.IMREAD_UNCHANGED)
+    depth_path = folder / "depth" / f"{source:06d}.png"
+    depth_mm = cv2.imread(str(depth_path), cv2.IMREAD_UNCHANGED)
+    if depth_mm is None:
+        raise ValueError(f"{depth_path}: not a depth PNG")
     yield Sample(
         f"{folder.name}-{source:06d}",
         torch.stack(images),
@@ -289,7 +295,8 @@ def _resolutions(text: str) -> list[tuple[int, int]]:
         raise argparse.ArgumentTypeError(f"expected HxW[,HxW...]: {err}") from None
 
 
-def _scene_count(text: str) -> int:
+def scene_count(text: str) -> int:
+    """argparse type: a number of scenes, >= 0."""
     if not text.isdigit():
         raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}")
     return int(text)
@@ -384,7 +391,7 @@ def main(argv: list[str] | None = None) -> int:
         "service's refine_rotations), rows named 'NAME, rotations refined'",
     )
     parser.add_argument(
-        "--synthetic", type=_scene_count, default=0, metavar="N", help="first N test-split scenes"
+        "--synthetic", type=scene_count, default=0, metavar="N", help="first N test-split scenes"
     )
     parser.add_argument(
         "--scannet",

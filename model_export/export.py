@@ -22,6 +22,7 @@ from torch import nn
 
 from model_export.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_metadata
 from model_export.config import RELEASE_VARIANTS
+from model_export.evaluation import scannet_folder_problem, scene_count
 from model_export.mvs2d import MVS2D
 from model_export.official import load_official_checkpoint
 from model_export.resnet import STAGE_STRIDES
@@ -290,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--validation-scenes",
-        type=int,
+        type=scene_count,
         default=8,
         metavar="N",
         help="rendered scenes per size on which reduced precisions are measured against fp32 "
@@ -317,7 +318,6 @@ def main(argv: list[str] | None = None) -> int:
         help="store weights as fp16 (half the file; computes in fp32)",
     )
     args = parser.parse_args(argv)
-    from model_export.evaluation import scannet_folder_problem
     from model_export.validation import VALIDATION_FRAMES
 
     for folder in args.validation_frames:
@@ -360,19 +360,29 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     print(f"wrote {args.out}: verified against PyTorch, worst {worst:.2e} of an output's scale")
     outputs = [args.out]
-    if args.int8:
-        from model_export.quantize import quantize_int8
+    try:
+        if args.int8:
+            from model_export.quantize import quantize_int8
 
-        quantize_int8(args.out, args.int8, model.config.training_resolution)
-        print(f"wrote {args.int8}: int8 twin")
-        outputs.append(args.int8)
-    if args.validation_scenes or args.validation_frames:
+            outputs.append(args.int8)
+            quantize_int8(args.out, args.int8, model.config.training_resolution)
+            print(f"wrote {args.int8}: int8 twin")
+        if args.validation_scenes or args.validation_frames:
+            for path in outputs:
+                _record_validation(args.out, path, args.validation_scenes, args.validation_frames)
+        if candidates:
+            _record_working_resolution(
+                args.out, candidates, args.validation_scenes, args.validation_frames
+            )
+    except BaseException as err:  # a model without the records it was asked for is not left
         for path in outputs:
-            _record_validation(args.out, path, args.validation_scenes, args.validation_frames)
-    if candidates:
-        _record_working_resolution(
-            args.out, candidates, args.validation_scenes, args.validation_frames
-        )
+            path.unlink(missing_ok=True)
+        removed = ", ".join(map(str, outputs))
+        if isinstance(err, ValueError | OSError):  # the validation data, named by the error
+            print(f"mvs2d-export: {err}; removed {removed}", file=sys.stderr)
+            return 1
+        print(f"mvs2d-export: stopped; removed {removed}", file=sys.stderr)
+        raise
     return 0
 
 

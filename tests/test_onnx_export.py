@@ -254,6 +254,27 @@ def test_export_command_on_our_checkpoint(tmp_path: Path, capsys) -> None:
     )
 
 
+def test_an_export_stopped_in_its_validation_leaves_no_model(tmp_path: Path, capsys) -> None:
+    """Validation frames whose images do not decode: exit 1 naming the file, and the exported
+    file goes too (it was left unvalidated beside a traceback)."""
+    checkpoint = tmp_path / "ours.safetensors"
+    save_checkpoint(deterministic_model("scannet"), checkpoint)
+    frames = tmp_path / "frames"
+    for sub in ("rgb", "depth", "pose"):
+        (frames / sub).mkdir(parents=True)
+    (frames / "intrinsics.txt").write_text("1 0 0\n0 1 0\n0 0 1\n")
+    (frames / "depth" / "000002.png").write_bytes(b"")
+    for frame in (2, 3, 4):
+        (frames / "rgb" / f"{frame:06d}.jpg").write_bytes(b"not a jpeg")
+        (frames / "pose" / f"{frame:06d}.txt").write_text("1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n")
+    out = tmp_path / "m.onnx"
+    command = ["--checkpoint", str(checkpoint), "--out", str(out), "--validation-scenes", "0"]
+    assert export_main([*command, "--validation-frames", str(frames)]) == 1
+    assert not out.exists()
+    err = capsys.readouterr().err
+    assert f"mvs2d-export: {frames / 'rgb' / '000002.jpg'}: not an image; removed {out}" in err
+
+
 def test_fp16_export_of_a_multi_stage_model_verifies(tmp_path: Path, capsys) -> None:
     """Matching logits are judged against their own size, not the depth range: with fp16-stored
     weights the deterministic multi-stage model's layer-4 logits (up to ~2.5e4) differ by ~0.01,
