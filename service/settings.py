@@ -21,7 +21,7 @@ BUNDLED_MODEL = Path(__file__).resolve().parent / "models" / "mvs2d_scannet_synt
 class Settings(BaseSettings):
     """Every knob of the server, documented in docs/service.md."""
 
-    model_config = SettingsConfigDict(env_prefix="MVS2D_")
+    model_config = SettingsConfigDict(env_prefix="MVS2D_", allow_inf_nan=False)
 
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535, description="0: any free port")

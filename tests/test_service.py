@@ -773,3 +773,26 @@ def test_a_model_that_loads_but_cannot_run_stops_the_server(
     assert done.returncode == 2, done.stderr[-2000:]
     assert "the model's warm-up inference failed: " in done.stderr
     assert "Reshape" in done.stderr.strip().splitlines()[-1]  # the runtime's reason, last line
+
+
+@pytest.mark.parametrize(
+    ("flags", "environment", "message"),
+    [
+        (["--port", "70000"], {}, "port\n  Input should be less than or equal to 65535"),
+        ([], {"MVS2D_MAX_WAIT_MS": "inf"}, "max_wait_ms\n  Input should be a finite number"),
+        ([], {"MVS2D_REQUEST_TIMEOUT_S": "nan"}, "request_timeout_s\n  Input should be a finite"),
+        (["--threads", "-1"], {}, "threads\n  Input should be greater than or equal to 0"),
+    ],
+)
+def test_settings_out_of_range_stop_the_server(
+    flags: list[str], environment: dict[str, str], message: str, capsys, monkeypatch
+) -> None:
+    """Exit 2 naming the setting before any model is loaded (an infinite batch wait or
+    timeout was taken as it came: requests would wait forever)."""
+    from service.cli import main as serve_main
+
+    for name, value in environment.items():
+        monkeypatch.setenv(name, value)
+    assert serve_main([*flags, "--model", "never-read.onnx"]) == 2
+    err = capsys.readouterr().err
+    assert "mvs2d-serve: bad settings" in err and message in err
