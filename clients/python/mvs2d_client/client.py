@@ -9,6 +9,7 @@ import asyncio
 import io
 import itertools
 import json
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -43,9 +44,25 @@ class DepthResult:
 
 @dataclass(frozen=True)
 class RetryPolicy:
+    """``retries`` of 503s and connection errors, waiting ``backoff_s`` doubled per attempt (or
+    the server's ``Retry-After``), at most ``max_delay_s``."""
+
     retries: int = 3
     backoff_s: float = 0.5
     max_delay_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.retries, bool) or not isinstance(self.retries, int) or self.retries < 0:
+            raise ValueError(f"retries must be a whole number >= 0, got {self.retries!r}")
+        if not (0 <= self.backoff_s < math.inf and 0 <= self.max_delay_s < math.inf):
+            raise ValueError("backoff_s and max_delay_s must be finite and >= 0")
+
+
+def _checked_timeout(timeout: float | None) -> float | None:
+    """A request timeout in seconds: finite and > 0, or None (wait as long as it takes)."""
+    if timeout is not None and not 0 < timeout < math.inf:
+        raise ValueError(f"timeout must be a finite number of seconds > 0 or None, got {timeout!r}")
+    return timeout
 
     def delay(self, attempt: int, retry_after: str | None) -> float:
         if retry_after is not None:
@@ -168,12 +185,14 @@ class Client:
     def __init__(
         self,
         base_url: str,
-        timeout: float = 120.0,
+        timeout: float | None = 120.0,
         retries: int = 3,
         headers: dict[str, str] | None = None,
     ) -> None:
         self.policy = RetryPolicy(retries=retries)
-        self._http = httpx.Client(base_url=base_url, timeout=timeout, headers=headers)
+        self._http = httpx.Client(
+            base_url=base_url, timeout=_checked_timeout(timeout), headers=headers
+        )
 
     def __enter__(self) -> "Client":
         return self
@@ -243,12 +262,14 @@ class AsyncClient:
     def __init__(
         self,
         base_url: str,
-        timeout: float = 120.0,
+        timeout: float | None = 120.0,
         retries: int = 3,
         headers: dict[str, str] | None = None,
     ) -> None:
         self.policy = RetryPolicy(retries=retries)
-        self._http = httpx.AsyncClient(base_url=base_url, timeout=timeout, headers=headers)
+        self._http = httpx.AsyncClient(
+            base_url=base_url, timeout=_checked_timeout(timeout), headers=headers
+        )
 
     async def __aenter__(self) -> "AsyncClient":
         return self

@@ -193,6 +193,26 @@ def test_a_dead_server_gives_a_clear_connection_error(views) -> None:
     assert not Client("http://127.0.0.1:9").ready()
 
 
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"timeout": 0}, "timeout must be a finite number of seconds > 0 or None, got 0"),
+        ({"timeout": float("inf")}, "timeout must be a finite number of seconds > 0 or None"),
+        ({"retries": -1}, "retries must be a whole number >= 0, got -1"),
+        ({"retries": 1.5}, "retries must be a whole number >= 0, got 1.5"),
+    ],
+)
+def test_client_settings_out_of_range_are_refused(options: dict, message: str) -> None:
+    """At construction, for both clients (a timeout of 0 failed every request as a
+    connection error; negative retries sent none)."""
+    for make in (Client, AsyncClient):
+        with pytest.raises(ValueError, match=message.replace("(", r"\(")):
+            make("http://127.0.0.1:9", **options)
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        RetryPolicy(backoff_s=-1)
+    Client("http://127.0.0.1:9", timeout=None).close()  # None: no timeout
+
+
 def test_the_servers_warnings_reach_the_caller(server, views, tmp_path, capsys) -> None:
     """A reference the server says cannot help (the source again, at its own pose: no
     baseline) comes back in ``DepthResult.warnings``, and ``mvs2d-client depth`` prints it."""
