@@ -30,11 +30,22 @@ def test_manifests_validate_against_the_kubernetes_schema() -> None:
     assert done.stdout.count("passed") + done.stderr.count("passed") == len(MANIFESTS) == 3
 
 
-def test_the_deployment_matches_the_service_settings() -> None:
+def _settings_of(env: dict[str, str], monkeypatch):
+    """The server's settings from a manifest's environment: each MVS2D_* value must be one it
+    takes (a value out of range stops the server)."""
+    from service.settings import Settings
+
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    return Settings()
+
+
+def test_the_deployment_matches_the_service_settings(monkeypatch) -> None:
     deployment = yaml.safe_load((ROOT / "deploy" / "kubernetes" / "deployment.yaml").read_text())
     pod = deployment["spec"]["template"]["spec"]
     container = pod["containers"][0]
     env = {e["name"]: e["value"] for e in container["env"]}
+    assert _settings_of(env, monkeypatch).threads == int(env["MVS2D_THREADS"])
     assert container["readinessProbe"]["httpGet"]["path"] == "/readyz"
     assert container["livenessProbe"]["httpGet"]["path"] == "/healthz"
     assert env["MVS2D_THREADS"] == container["resources"]["limits"]["cpu"]
@@ -42,7 +53,9 @@ def test_the_deployment_matches_the_service_settings() -> None:
     assert container["ports"][0]["containerPort"] == 8000
 
 
-def test_the_kserve_predictor_is_a_valid_container_on_the_v2_routes(tmp_path: Path) -> None:
+def test_the_kserve_predictor_is_a_valid_container_on_the_v2_routes(
+    tmp_path: Path, monkeypatch
+) -> None:
     """kubernetes-validate knows no KServe CRD: the predictor's pod part (containers, volumes)
     is validated as a Pod, and its probes and port are checked against the service."""
     from service.app import ROUTERS
@@ -65,6 +78,7 @@ def test_the_kserve_predictor_is_a_valid_container_on_the_v2_routes(tmp_path: Pa
     assert done.returncode == 0, done.stdout + done.stderr
     container = predictor["containers"][0]
     env = {e["name"]: e["value"] for e in container["env"]}
+    assert _settings_of(env, monkeypatch).port == 8080
     routes = {route.path for router in ROUTERS for route in router.routes}
     for probe in ("startupProbe", "readinessProbe", "livenessProbe"):
         assert container[probe]["httpGet"]["path"] in routes, probe
