@@ -127,6 +127,9 @@ def test_config_file_and_flags(tmp_path: Path) -> None:
         (["--precision", "fp8"], "precision must be one of ('fp32', 'bf16', 'auto'), got 'fp8'"),
         (["--variant", "nope"], "unknown variant 'nope'"),
         (["--config", "missing.toml"], "No such file or directory: 'missing.toml'"),
+        (["--stop-at", "-1"], "argument --stop-at: expected a whole number >= 1, got '-1'"),
+        (["--render-pool", "0"], "argument --render-pool: expected a whole number >= 1, got '0'"),
+        (["--render-pool", "2"], "--render-pool: rendering a pool needs scene_pool > 0"),
     ],
 )
 def test_settings_that_cannot_train_are_usage_errors(

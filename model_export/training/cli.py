@@ -23,13 +23,13 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument(
         "--stop-at",
-        type=int,
+        type=_at_least_one,
         metavar="STEP",
         help="save the run state after STEP and stop (a run split over sessions; --resume goes on)",
     )
     parser.add_argument(
         "--render-pool",
-        type=int,
+        type=_at_least_one,
         metavar="WORKERS",
         help="first render the scene pool into sample_cache with this many processes",
     )
@@ -54,7 +54,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {snapshot_path} (step {step})")
         return 0
     if pool_workers is not None:
-        rendered = render_pool(config, pool_workers)
+        try:
+            rendered = render_pool(config, pool_workers)
+        except ValueError as err:  # no pool to render (checked before any rendering)
+            parser.error(f"--render-pool: {err}")
         print(f"rendered {rendered} samples into {config.sample_cache}")
     final = train(config, resume=resume, stop_at=stop_at)
     print(f"wrote {final}")
@@ -69,3 +72,10 @@ def _switch(text: str) -> bool:
     if value in ("false", "no", "0"):
         return False
     raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+
+
+def _at_least_one(text: str) -> int:
+    """A step or worker count: a whole number >= 1."""
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}")
+    return int(text)
