@@ -14,7 +14,7 @@ from tqdm import tqdm
 from mvs2d_client import data, scan_outputs
 from mvs2d_client.client import Client
 from mvs2d_client.errors import MVS2DError
-from mvs2d_client.fusion import FusionSettings, fuse
+from mvs2d_client.fusion import FilteredFrame, FusionSettings, fuse
 from mvs2d_client.mesh import MeshSettings, TsdfMesh
 from mvs2d_client.metrics import NAMES, depth_metrics
 from mvs2d_client.scene import Scene, choose_references, no_reference_reason
@@ -189,7 +189,15 @@ def _fuse_scan(
     if not frames:
         raise MVS2DError(f"--fuse: no frame of {args.folder} is done in {out}")
     started = time.monotonic()
-    report = fuse(frames, out / "fused.ply", settings, consumer=mesh)
+    what = "fuse" if mesh is None else "fuse + mesh"
+    with tqdm(total=len(frames), unit="frame", desc=what, file=sys.stderr) as progress:
+
+        def each(filtered: FilteredFrame) -> None:
+            if mesh is not None:
+                mesh(filtered)
+            progress.update(1)
+
+        report = fuse(frames, out / "fused.ply", settings, consumer=each)
     colour = "colour" if scan_outputs.colours_available() else "grey (no Pillow)"
     print(
         f"fused {report.points} points from {len(frames)} frames into {out / 'fused.ply'} "

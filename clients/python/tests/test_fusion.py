@@ -143,8 +143,10 @@ def test_scan_fuse_writes_the_world_frame(tmp_path: Path, capsys, convention, ax
     options = ["--pose-convention", convention, "--axes", axes, "--fuse", *EXACT_OPTIONS]
     server = ["--server", "http://127.0.0.1:9", "--retries", "0"]
     assert main([*server, "scan", str(folder), "--out", str(folder / "out"), *options]) == 0
-    summary = capsys.readouterr().out
+    printed = capsys.readouterr()
+    summary = printed.out
     assert f"0 frames written, {FRAMES} already done, 0 failed" in summary
+    assert "fuse: 100%" in printed.err and f"{FRAMES}/{FRAMES}" in printed.err  # progress
     count = int(re.search(r"fused (\d+) points from 12 frames", summary)[1])
     points, _, _ = read_points(folder / "out" / "fused.ply")
     assert len(points) == count > 0
