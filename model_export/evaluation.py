@@ -90,7 +90,8 @@ def scannet_folder_problem(folder: Path, frames: list[int]) -> str | None:
         needed += [folder / "rgb" / f"{frame:06d}.jpg", folder / "pose" / f"{frame:06d}.txt"]
     missing = [str(path.relative_to(folder)) for path in needed if not path.is_file()]
     if missing:
-        return f"{folder}: no {', '.join(missing)} (a ScanNet-style folder: rgb/, depth/, pose/, intrinsics.txt)"
+        layout = "a ScanNet-style folder: rgb/, depth/, pose/, intrinsics.txt"
+        return f"{folder}: no {', '.join(missing)} ({layout})"
     return None
 
 

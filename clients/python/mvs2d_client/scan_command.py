@@ -38,8 +38,9 @@ def scan_command(args: argparse.Namespace) -> int:
         raise UsageError(
             f"--min-depth {args.min_depth:g} must be under --max-depth {args.max_depth:g}"
         )
-    fusion = _fusion_settings(args)  # before any frame is sent, as the mesh:
-    mesh = _mesh_or_none(args, scene)  # Open3D may be missing
+    # checked before any frame is sent: the fusion settings, the mesh's (and Open3D)
+    fusion = _fusion_settings(args)
+    mesh = _mesh_or_none(args, scene)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out: {out} is a file; give a folder (made if missing)")
