@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from mvs2d_client.scale import UnitScale, auto_unit_scale, given_unit_scale
-from mvs2d_client.scene import Frame, Scene, depth_map_of
+from mvs2d_client.scene import Frame, Scene, depth_map_of, intrinsics_problem
 
 CAMERA_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "OPENCV")
 
@@ -93,7 +93,11 @@ def _read_cameras(path: Path) -> dict[str, np.ndarray]:
             raise ValueError(
                 f"camera {camera_id}: model {model} is not supported ({', '.join(CAMERA_MODELS)})"
             )
-        cameras[camera_id] = np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1.0]])
+        k = np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1.0]])
+        problem = intrinsics_problem(k)
+        if problem:
+            raise ValueError(f"{path}: camera {camera_id}: {problem}")
+        cameras[camera_id] = k
     return cameras
 
 

@@ -69,6 +69,18 @@ class Scene:
             seen[frame.name] = frame.image
 
 
+def intrinsics_problem(k: np.ndarray) -> str | None:
+    """Why [3, 3] ``k`` cannot be a pinhole camera (the service refuses it for every frame that
+    uses it), or None: finite, focal lengths > 0, last row (0, 0, 1)."""
+    if not np.all(np.isfinite(k)):
+        return "holds NaN or Inf"
+    if not (k[0, 0] > 0 and k[1, 1] > 0):
+        return f"focal lengths must be > 0, got fx={k[0, 0]:g}, fy={k[1, 1]:g}"
+    if not np.allclose(k[2], (0, 0, 1)):
+        return f"last row must be (0, 0, 1), got {k[2].tolist()}"
+    return None
+
+
 def depth_map_of(folder: str | Path | None, stem: str) -> Path | None:
     """``folder/<stem>.png`` where it exists."""
     if folder is None:
@@ -92,7 +104,13 @@ def read_scannet_folder(
         )
     root = Path(folder)
     depths = root / "depth" if depth_folder is None else Path(depth_folder)
-    k = np.loadtxt(root / "intrinsics.txt")[:3, :3]
+    k = np.loadtxt(root / "intrinsics.txt", ndmin=2)
+    if k.shape not in ((3, 3), (4, 4)):
+        raise ValueError(f"{root / 'intrinsics.txt'}: expected a 3x3 or 4x4 matrix, got {k.shape}")
+    k = k[:3, :3]
+    problem = intrinsics_problem(k)
+    if problem:
+        raise ValueError(f"{root / 'intrinsics.txt'}: {problem}")
     frames = []
     for image in sorted((root / "rgb").glob("*.jpg")):
         pose_file = root / "pose" / f"{image.stem}.txt"

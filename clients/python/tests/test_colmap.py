@@ -126,6 +126,41 @@ def test_options_that_do_not_fit_a_colmap_model(tmp_path, capsys) -> None:
     assert "a finite number of metres per unit > 0" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(
+    ("where", "cameras", "message"),
+    [
+        ("colmap", "1 PINHOLE 160 120 0 0 80 60\n", "camera 1: focal lengths must be > 0"),
+        ("scannet", "500 0 320\n0 nan 240\n0 0 1\n", "intrinsics.txt: holds NaN or Inf"),
+        ("scannet", "500 0 320 0\n", "intrinsics.txt: expected a 3x3 or 4x4 matrix, got (1, 4)"),
+    ],
+)
+def test_cameras_no_frame_could_use_are_refused_before_any_request(
+    tmp_path, capsys, where: str, cameras: str, message: str
+) -> None:
+    """Every frame shares them: one error naming the file (nothing listens at the URL), not one
+    422 per frame."""
+    if where == "colmap":
+        folder = colmap_model(tmp_path / "colmap", UNITS_PER_METRE)
+        (folder / "cameras.txt").write_text(cameras)
+        options = ["--unit-scale", "1"]
+    else:
+        folder = tmp_path / "room"
+        for sub in ("rgb", "pose"):
+            (folder / sub).mkdir(parents=True)
+            (folder / sub / f"000000.{'jpg' if sub == 'rgb' else 'txt'}").write_bytes(
+                (EXAMPLE / sub / f"000000.{'jpg' if sub == 'rgb' else 'txt'}").read_bytes()
+            )
+        (folder / "intrinsics.txt").write_text(cameras)
+        options = ["--pose-convention", "camera_to_world"]
+    out = tmp_path / "out"
+    assert (
+        main(["--server", "http://127.0.0.1:9", "scan", str(folder), "--out", str(out), *options])
+        == 1
+    )
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_auto_without_points_is_refused(tmp_path, capsys) -> None:
     model = colmap_model(tmp_path / "colmap", UNITS_PER_METRE, with_points=False)
     assert not (model / "points3D.txt").exists()
