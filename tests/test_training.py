@@ -146,6 +146,15 @@ def test_settings_that_cannot_train_are_usage_errors(
     assert not Path("never-made").exists()
 
 
+def test_a_missing_init_checkpoint_is_named(tmp_path: Path, capsys) -> None:
+    from model_export.training.cli import main
+
+    for flag in ("--init-checkpoint", "--init-official"):
+        missing = str(tmp_path / "missing.pt")
+        assert main([flag, missing, "--steps", "1", "--out-dir", str(tmp_path / "run")]) == 2
+        assert "mvs2d-train: " in capsys.readouterr().err
+
+
 def test_a_whole_number_setting_in_a_file_must_be_one(tmp_path: Path) -> None:
     path = tmp_path / "run.toml"
     path.write_text("steps = 1000.0\n")

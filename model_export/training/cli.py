@@ -2,11 +2,13 @@
 
 import argparse
 import logging
+import sys
 import tomllib
 from dataclasses import fields
 from pathlib import Path
 
 from model_export import training
+from model_export.checkpoint import CheckpointError
 from model_export.training.datasets import render_pool
 from model_export.training.loop import snapshot, train
 from model_export.training.settings import TrainConfig, load_train_config
@@ -59,7 +61,11 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as err:  # no pool to render (checked before any rendering)
             parser.error(f"--render-pool: {err}")
         print(f"rendered {rendered} samples into {config.sample_cache}")
-    final = train(config, resume=resume, stop_at=stop_at)
+    try:
+        final = train(config, resume=resume, stop_at=stop_at)
+    except CheckpointError as err:  # an init checkpoint that is missing or not of the variant
+        print(f"mvs2d-train: {err}", file=sys.stderr)
+        return 2
     print(f"wrote {final}")
     return 0
 
