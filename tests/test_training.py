@@ -152,7 +152,8 @@ def test_a_missing_init_checkpoint_is_named(tmp_path: Path, capsys) -> None:
     for flag in ("--init-checkpoint", "--init-official"):
         missing = str(tmp_path / "missing.pt")
         assert main([flag, missing, "--steps", "1", "--out-dir", str(tmp_path / "run")]) == 2
-        assert "mvs2d-train: " in capsys.readouterr().err
+        err = capsys.readouterr().err
+        assert err.startswith("mvs2d-train: ") and missing in err and "Traceback" not in err
 
 
 def test_a_whole_number_setting_in_a_file_must_be_one(tmp_path: Path) -> None:
