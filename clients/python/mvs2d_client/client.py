@@ -57,13 +57,6 @@ class RetryPolicy:
         if not (0 <= self.backoff_s < math.inf and 0 <= self.max_delay_s < math.inf):
             raise ValueError("backoff_s and max_delay_s must be finite and >= 0")
 
-
-def _checked_timeout(timeout: float | None) -> float | None:
-    """A request timeout in seconds: finite and > 0, or None (wait as long as it takes)."""
-    if timeout is not None and not 0 < timeout < math.inf:
-        raise ValueError(f"timeout must be a finite number of seconds > 0 or None, got {timeout!r}")
-    return timeout
-
     def delay(self, attempt: int, retry_after: str | None) -> float:
         if retry_after is not None:
             try:
@@ -71,6 +64,13 @@ def _checked_timeout(timeout: float | None) -> float | None:
             except ValueError:
                 pass
         return min(self.backoff_s * 2**attempt, self.max_delay_s)
+
+
+def _checked_timeout(timeout: float | None) -> float | None:
+    """A request timeout in seconds: finite and > 0, or None (wait as long as it takes)."""
+    if timeout is not None and not 0 < timeout < math.inf:
+        raise ValueError(f"timeout must be a finite number of seconds > 0 or None, got {timeout!r}")
+    return timeout
 
 
 def _image_bytes(image: ImageInput, name: str) -> tuple[str, bytes, str]:
