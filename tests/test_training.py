@@ -159,7 +159,13 @@ def test_a_missing_init_checkpoint_is_named(tmp_path: Path, capsys) -> None:
 def test_a_whole_number_setting_in_a_file_must_be_one(tmp_path: Path) -> None:
     path = tmp_path / "run.toml"
     path.write_text("steps = 1000.0\n")
-    with pytest.raises(ValueError, match="steps must be a whole number >= 0, got 1000.0"):
+    with pytest.raises(ValueError, match="steps must be a whole number, got 1000.0"):
+        load_train_config(path, {})
+    path.write_text("learning_rate = [1]\n")
+    with pytest.raises(ValueError, match=r"learning_rate must be a number, got \[1\]"):
+        load_train_config(path, {})
+    path.write_text("steps = [\n")
+    with pytest.raises(ValueError, match=f"{path}: not TOML"):
         load_train_config(path, {})
 
 

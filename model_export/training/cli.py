@@ -3,7 +3,6 @@
 import argparse
 import logging
 import sys
-import tomllib
 from dataclasses import fields
 from pathlib import Path
 
@@ -49,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     try:
         config = load_train_config(config_path, args)
-    except (ValueError, TypeError, OSError, tomllib.TOMLDecodeError) as err:
+    except (ValueError, TypeError, OSError) as err:  # TOMLDecodeError is a ValueError
         parser.error(str(err))
     if snapshot_path is not None:
         step = snapshot(Path(config.out_dir), snapshot_path)

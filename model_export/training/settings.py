@@ -24,6 +24,7 @@ LEAST_COUNTS = {
     "scene_pool": 0,
 }
 """The whole-number settings and the least value each takes (a source and a reference: 2 views)."""
+KIND_NAMES = {bool: "true or false", int: "a whole number", float: "a number", str: "a string"}
 
 
 @dataclass(frozen=True)
@@ -77,15 +78,16 @@ class TrainConfig:
     ``height`` x ``width`` frames."""
 
     def __post_init__(self) -> None:
-        for name in ("compile", "init_partial"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"{name} must be true or false, got {getattr(self, name)!r}")
+        for field in fields(self):  # a TOML file can hold any type
+            value = getattr(self, field.name)
+            if not _is_of(value, field.type):
+                raise ValueError(f"{field.name} must be {KIND_NAMES[field.type]}, got {value!r}")
         if self.init_partial and not self.init_checkpoint:
             raise ValueError("init_partial needs an init_checkpoint")
         get_config(self.variant)  # refuses an unknown variant, naming the known ones
         for name, least in LEAST_COUNTS.items():
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            if value < least:
                 raise ValueError(f"{name} must be a whole number >= {least}, got {value!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
@@ -104,6 +106,14 @@ class TrainConfig:
         for framing in training_framings(self):  # refuses a malformed list
             if framing.size[0] % 32 or framing.size[1] % 32:
                 raise ValueError(f"framing {framing}: the network takes multiples of 32")
+
+
+def _is_of(value: object, kind: type) -> bool:
+    """Whether a setting's ``value`` is of its declared ``kind`` (an int is a float, a bool is
+    neither)."""
+    if isinstance(value, bool) or kind is bool:
+        return isinstance(value, bool) and kind is bool
+    return isinstance(value, int | float) if kind is float else isinstance(value, kind)
 
 
 def training_framings(config: "TrainConfig") -> tuple[Framing, ...]:
@@ -127,7 +137,10 @@ def load_train_config(path: Path | None, overrides: dict[str, object]) -> TrainC
     """Defaults, then the TOML file, then the non-None flag values."""
     values: dict[str, object] = {}
     if path is not None:
-        values.update(tomllib.loads(path.read_text()))
+        try:
+            values.update(tomllib.loads(path.read_text()))
+        except tomllib.TOMLDecodeError as err:
+            raise ValueError(f"{path}: not TOML ({err})") from None
     known = {f.name for f in fields(TrainConfig)}
     unknown = sorted(set(values) - known)
     if unknown:
