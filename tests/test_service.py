@@ -527,6 +527,12 @@ def bad_requests() -> list[tuple[str, dict, int, str]]:
             "query: unknown parameters ['fromat']",
         ),
         (
+            "format twice in the query",  # the last one was taken
+            {**multipart(good, meta), "params": [("format", "png"), ("format", "npz")]},
+            422,
+            "query: format is given 2 times: ['png', 'npz']",
+        ),
+        (
             "oversized body",
             {"content": b"x" * (3 * 1024 * 1024), "headers": {"content-type": "application/json"}},
             413,

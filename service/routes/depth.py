@@ -24,7 +24,14 @@ QUERY_PARAMETERS = {"format"}
 
 def check_query(request: Request) -> None:
     """422 for a query parameter ``/depth`` does not take: refused, like an unknown metadata
-    field, rather than ignored (a ``?working_resolution=`` would otherwise run at the default)."""
+    field, rather than ignored (a ``?working_resolution=`` would otherwise run at the default);
+    and for one given twice (the last one was taken silently)."""
+    for name in QUERY_PARAMETERS:
+        given = request.query_params.getlist(name)
+        if len(given) > 1:
+            raise HTTPProblem(
+                422, "Invalid request", f"query: {name} is given {len(given)} times: {given}", name
+            )
     unknown = sorted(set(request.query_params) - QUERY_PARAMETERS)
     if not unknown:
         return
