@@ -15,12 +15,19 @@ ACCEPTED = {"application/json": "json", NPZ_MEDIA_TYPE: "npz", "image/png": "png
 
 
 def choose_format(query: str | None, metadata: str | None, accept: str | None) -> str:
-    """The answer format: ``?format=`` first, then the request's ``format``, then Accept, then
-    ``json``."""
+    """The answer format: ``?format=`` or the request's ``format`` (a 422 where both are given and
+    differ), then Accept, then ``json``."""
     if query is not None:
         if query not in ("npz", "json", "png"):
             raise HTTPProblem(
                 422, "Invalid request", f"format: must be npz, json or png, got {query!r}", "format"
+            )
+        if metadata is not None and metadata != query:
+            raise HTTPProblem(
+                422,
+                "Invalid request",
+                f"format: ?format={query} and the request's format {metadata!r} differ; give one",
+                "format",
             )
         return query
     if metadata is not None:

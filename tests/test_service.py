@@ -527,6 +527,12 @@ def bad_requests() -> list[tuple[str, dict, int, str]]:
             "query: unknown parameters ['fromat']",
         ),
         (
+            "formats that differ",  # the query's won silently
+            {**multipart(good, dict(meta, format="json")), "params": {"format": "png"}},
+            422,
+            "format: ?format=png and the request's format 'json' differ; give one",
+        ),
+        (
             "format twice in the query",  # the last one was taken
             {**multipart(good, meta), "params": [("format", "png"), ("format", "npz")]},
             422,
