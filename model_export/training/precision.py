@@ -5,6 +5,7 @@ from pathlib import Path
 import torch
 
 CPUINFO = Path("/proc/cpuinfo")
+PRECISIONS = ("fp32", "bf16", "auto")
 
 
 def resolve_precision(
@@ -17,7 +18,7 @@ def resolve_precision(
         return None
     if precision == "bf16":
         return torch.bfloat16
-    if precision != "auto":
+    if precision not in PRECISIONS:
         raise ValueError(f"precision must be fp32, bf16 or auto, got {precision!r}")
     if device.type == "cuda":
         return torch.bfloat16

@@ -7,10 +7,10 @@ from pathlib import Path
 
 from model_export.config import get_config
 from model_export.data.synthetic import Framing
+from model_export.training.precision import PRECISIONS
 from mvs2d_contract.onnx_io import side_problem
 
 LR_SCHEDULES = ("constant", "cosine")
-PRECISIONS = ("fp32", "bf16", "auto")
 LEAST_COUNTS = {
     "steps": 0,
     "batch_size": 1,
@@ -104,8 +104,10 @@ class TrainConfig:
             if problem:
                 raise ValueError(problem)
         for framing in training_framings(self):  # refuses a malformed list
-            if framing.size[0] % 32 or framing.size[1] % 32:
-                raise ValueError(f"framing {framing}: the network takes multiples of 32")
+            for name, side in zip(("height", "width"), framing.size, strict=True):
+                problem = side_problem(name, side)
+                if problem:
+                    raise ValueError(f"framing {framing}: {problem}")
 
 
 def _is_of(value: object, kind: type) -> bool:
