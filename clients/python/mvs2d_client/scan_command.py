@@ -73,7 +73,7 @@ def scan_command(args: argparse.Namespace) -> int:
         )
         if not chosen:
             reason = no_reference_reason(poses, index, convention, metres_per_unit)
-            raise MVS2DError(f"{frame.name}: {reason}")
+            raise MVS2DError(reason)
         views = [index, *chosen]
         result = client.depth(
             frame.image,

@@ -19,6 +19,8 @@ REFERENCE_BASELINE_M = (0.05, 0.6)
 """Baselines (metres) a reference may have to its source: MVS2D's ScanNet triples are 0.1-0.5 m."""
 TARGET_BASELINE_M = 0.2
 MAX_REFERENCE_ANGLE_DEG = 20.0
+ORTHONORMAL_TOLERANCE = 1e-3
+"""The most a pose's rotation may be off orthonormal (max abs of R^T R - I), as the service says."""
 
 
 @dataclass
@@ -126,18 +128,53 @@ def read_scannet_folder(
     return Scene(frames, pose_convention, given_unit_scale(unit_scale, how))
 
 
+def pose_problems(poses: np.ndarray) -> list[str | None]:
+    """Per pose of [V, 4, 4], why it cannot place its camera, or None: the service's rule (finite,
+    last row (0, 0, 0, 1), rotation orthonormal within 1e-3 and not a reflection). ScanNet writes
+    ``-inf`` where its tracking was lost."""
+    poses = np.asarray(poses, dtype=np.float64)
+    finite = np.isfinite(poses).all(axis=(1, 2))
+    safe = np.where(finite[:, None, None], poses, np.eye(4))
+    last_row = np.abs(safe[:, 3] - (0, 0, 0, 1)).max(axis=1)
+    rotations = safe[:, :3, :3]
+    orthonormal = np.abs(np.swapaxes(rotations, 1, 2) @ rotations - np.eye(3)).max(axis=(1, 2))
+    determinant = np.linalg.det(rotations)
+    problems: list[str | None] = []
+    for view in range(len(poses)):
+        if not finite[view]:
+            problems.append("holds NaN or Inf (ScanNet writes -inf where tracking was lost)")
+        elif last_row[view] > 1e-9:
+            problems.append(f"last row must be (0, 0, 0, 1), got {safe[view, 3].tolist()}")
+        elif orthonormal[view] > ORTHONORMAL_TOLERANCE:
+            error = orthonormal[view]
+            problems.append(f"rotation is not orthonormal (max |R^T R - I| = {error:.3g})")
+        elif determinant[view] < 0:
+            problems.append(f"rotation has determinant {determinant[view]:.3g} (a reflection)")
+        else:
+            problems.append(None)
+    return problems
+
+
 def neighbour_geometry(
     poses: np.ndarray, index: int, pose_convention: str, metres_per_unit: float = 1.0
 ) -> tuple[np.ndarray, np.ndarray]:
     """Baselines (metres) and rotation angles (degrees), both [V], of every frame to frame
-    ``index``; poses [V, 4, 4] in ``pose_convention``, translations in pose units."""
+    ``index``; poses [V, 4, 4] in ``pose_convention``, translations in pose units. NaN for a frame
+    whose pose has a problem (:func:`pose_problems`), and everywhere where frame ``index``'s has."""
     poses = np.asarray(poses, dtype=np.float64)
-    c2w = np.linalg.inv(poses) if pose_convention == "world_to_camera" else poses
+    usable = np.array([problem is None for problem in pose_problems(poses)])
+    distance, angle = np.full(len(poses), np.nan), np.full(len(poses), np.nan)
+    if not usable[index]:
+        return distance, angle
+    good = poses[usable]
+    c2w = np.linalg.inv(good) if pose_convention == "world_to_camera" else good
     centres, rotations = c2w[:, :3, 3], c2w[:, :3, :3]
-    distance = np.linalg.norm(centres - centres[index], axis=1) * metres_per_unit
-    relative = np.einsum("ij,vjk->vik", rotations[index].T, rotations)
+    own = int(np.count_nonzero(usable[:index]))  # frame ``index`` among the usable ones
+    distance[usable] = np.linalg.norm(centres - centres[own], axis=1) * metres_per_unit
+    relative = np.einsum("ij,vjk->vik", rotations[own].T, rotations)
     cosine = (np.trace(relative, axis1=1, axis2=2) - 1) / 2
-    return distance, np.degrees(np.arccos(np.clip(cosine, -1, 1)))
+    angle[usable] = np.degrees(np.arccos(np.clip(cosine, -1, 1)))
+    return distance, angle
 
 
 def choose_references(
@@ -153,7 +190,8 @@ def choose_references(
     """Indices of up to ``count`` frames whose baseline to frame ``index`` lies in ``baseline_m``
     (metres: pose units times ``metres_per_unit``) and whose rotation differs by at most
     ``max_angle_deg``, those nearest ``target_baseline_m`` first (the kind of spacing MVS2D's
-    ScanNet triples have). The same neighbours at any unit, given its scale."""
+    ScanNet triples have). The same neighbours at any unit, given its scale. A frame whose pose
+    has a problem (:func:`pose_problems`) is never chosen, and has none."""
     distance, angle = neighbour_geometry(poses, index, pose_convention, metres_per_unit)
     ok = (distance >= baseline_m[0]) & (distance <= baseline_m[1]) & (angle <= max_angle_deg)
     ok[index] = False
@@ -165,13 +203,19 @@ def choose_references(
 def no_reference_reason(
     poses: np.ndarray, index: int, pose_convention: str, metres_per_unit: float
 ) -> str:
-    """Why frame ``index`` has no reference: the windows and its nearest frame, in metres."""
+    """Why frame ``index`` has no reference: its pose's problem, or the windows and its nearest
+    frame with a usable pose, in metres."""
+    own_problem = pose_problems(np.asarray(poses)[index : index + 1])[0]
+    if own_problem is not None:
+        return f"unusable pose ({own_problem}): no references can be chosen for it"
     distance, angle = neighbour_geometry(poses, index, pose_convention, metres_per_unit)
     low, high = REFERENCE_BASELINE_M
     windows = f"baseline {low:g}-{high:g} m and rotation <= {MAX_REFERENCE_ANGLE_DEG:g} deg"
-    if len(poses) < 2:
-        return f"no other frame (references need {windows})"
     others = np.delete(np.arange(len(poses)), index)
+    others = others[np.isfinite(distance[others])]
+    if not len(others):
+        which = "frame with a usable pose" if len(poses) > 1 else "frame"
+        return f"no other {which} (references need {windows})"
     nearest = others[np.argmin(distance[others])]
     return (
         f"no frame within {windows}: the nearest is {distance[nearest]:.4g} m away "

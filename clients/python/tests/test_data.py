@@ -113,6 +113,32 @@ def test_no_reference_names_the_nearest_frame_and_the_scale() -> None:
     assert "nearest is 0.0226 m away" in reason and "give --unit-scale" in reason
 
 
+def test_a_frame_whose_pose_cannot_place_it_is_never_a_reference_and_has_none() -> None:
+    """ScanNet writes -inf where tracking was lost; a singular or reflected matrix is no camera
+    either. Such frames are named with their problem and left out; the others choose as before."""
+    poses = np.repeat(np.eye(4)[None], 6, 0)
+    for i in range(6):
+        poses[i, 0, 3] = 0.2 * i
+    poses[1] = -np.inf
+    poses[2] = 0.0
+    poses[3, :3, :3] = np.diag([1.0, 1.0, -1.0])  # a reflection
+    poses[4, :3, :3] *= 1.01  # scaled, not orthonormal
+    problems = scene.pose_problems(poses)
+    assert problems[0] is None and problems[5] is None
+    assert "NaN or Inf" in problems[1] and "last row" in problems[2]
+    assert "determinant -1" in problems[3] and "not orthonormal" in problems[4]
+    assert scene.choose_references(poses, 0, "world_to_camera", count=5, baseline_m=(0, 2)) == [5]
+    for bad in (1, 2, 3, 4):
+        assert scene.choose_references(poses, bad, "world_to_camera", count=5) == []
+        reason = scene.no_reference_reason(poses, bad, "world_to_camera", 1.0)
+        assert reason.startswith("unusable pose (" + problems[bad]), reason
+    # the nearest frame a reason names is one with a usable pose (frame 5, 1 m away)
+    assert "nearest is 1 m away" in scene.no_reference_reason(poses, 0, "world_to_camera", 1.0)
+    assert "no other frame with a usable pose" in scene.no_reference_reason(
+        poses[[0, 1]], 0, "world_to_camera", 1.0
+    )
+
+
 def test_writers(tmp_path: Path) -> None:
     from PIL import Image
 

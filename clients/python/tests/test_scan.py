@@ -48,6 +48,20 @@ def test_scan_writes_resumes_and_evaluates(server, tmp_path: Path, capsys) -> No
         assert abs(float(printed[name]) - expected[name]) < 1e-4, name
 
 
+def test_a_frame_without_a_pose_fails_alone_naming_why(server, tmp_path: Path, capsys) -> None:
+    """ScanNet's -inf pose (tracking lost): that frame fails without a request, the others are
+    written with references that have poses."""
+    folder = make_scannet_folder(tmp_path / "scene")
+    np.savetxt(folder / "pose" / "000001.txt", np.full((4, 4), -np.inf))
+    out = tmp_path / "out"
+    args = ["--server", server.url, "scan", str(folder), "--out", str(out)]
+    assert main([*args, "--pose-convention", "camera_to_world"]) == 1
+    printed = capsys.readouterr().out
+    assert "2 frames written, 0 already done, 1 failed" in printed
+    assert "failed 000001: unusable pose (holds NaN or Inf" in printed
+    assert not (out / "000001_depth.npy").exists() and (out / "000002_depth.npy").is_file()
+
+
 def test_scan_needs_the_pose_convention(tmp_path: Path, capsys) -> None:
     folder = make_scannet_folder(tmp_path / "scene")
     assert main(["scan", str(folder), "--out", str(tmp_path / "o")]) == 2
