@@ -8,9 +8,11 @@ a long sequence.
 Each rendered sequence (``model_export.data.sequences``: a camera panning along a room) is
 scanned by ``mvs2d-client scan`` against a live server on the bundled model (at its default
 working resolution, or ``--working-resolution``), then:
-- raw: every pixel of every frame back-projected, and the pixels whose confidence passes each of
-  :data:`RAW_CONFIDENCES` (the model's own filter, to set fusion against at equal completeness);
-- fusion: ``mvs2d-client scan --fuse`` with its defaults and a few other thresholds;
+- raw: every pixel of every frame back-projected, the pixels whose confidence passes each of
+  :data:`RAW_CONFIDENCES` (the model's own filter, to set fusion against at equal completeness),
+  and every pixel after the photometric refinement that ``--fuse`` runs first;
+- fusion: ``mvs2d-client scan --fuse`` with its defaults and a few other thresholds, refined
+  first (the default) and not (``--no-fuse-refine``);
 - TSDF: the mesh's vertices (``--mesh`` defaults) from the fusion-filtered depth.
 Clouds are thinned to one point per 1 cm voxel, as is the ground truth (every frame's true depth
 back-projected). Accuracy: share of predicted points within 5/10 cm of the truth; completeness:
@@ -47,30 +49,49 @@ from live_server import running_server  # noqa: E402
 from model_export.data.sequences import render_sequence  # noqa: E402
 from model_export.data.synthetic import TEST_SEED_BASE  # noqa: E402
 from model_export.validation import cpu_model  # noqa: E402
+from mvs2d_client import data  # noqa: E402
 from mvs2d_client.camera import back_project, project, to_camera, to_world  # noqa: E402
 from mvs2d_client.cli import main as client_main  # noqa: E402
-from mvs2d_client.fusion import FrameMaps, FusionFrame, fuse  # noqa: E402
+from mvs2d_client.fusion import FrameMaps, FusionFrame, FusionSettings, fuse  # noqa: E402
+from mvs2d_client.photometric import grey_of, refine_depth  # noqa: E402
+from mvs2d_client.scene import choose_references  # noqa: E402
 from service.settings import BUNDLED_MODEL  # noqa: E402
 
 SHARED = Path(os.environ.get("MVS2D_SHARED", ROOT.parent / "shared"))
 VOXEL_M = 0.01
-SETTINGS = (  # (k neighbours that must agree, relative depth error, pixel error, min confidence)
-    (1, 0.02, 1, 0.0),
-    (1, 0.05, 2, 0.0),
-    (1, 0.10, 4, 0.0),
-    (1, 0.10, 4, 0.3),
-    (2, 0.05, 2, 0.0),
-    (1, 0.30, 8, 0.0),
+SETTINGS = (  # (k neighbours that must agree, relative depth error, pixel error, refined first)
+    (1, 0.10, 4, True),
+    (0, 0.10, 4, True),
+    (1, 0.30, 8, True),
+    (2, 0.05, 2, True),
+    (1, 0.10, 4, False),
+    (1, 0.02, 1, False),
 )
-RAW_CONFIDENCES = (0.05, 0.1, 0.2, 0.3)
+RAW_CONFIDENCES = (0.1, 0.2)
 """Confidence thresholds of the filtered raw rows."""
 VARIANTS = {
-    f"fusion k={k} {100 * depth:g}% {pixels}px c>={confidence:g}": [
+    f"fusion k={k} {100 * depth:g}% {pixels}px" + ("" if refined else ", not refined"): [
         *("--fuse-agree", str(k), "--fuse-depth-error", str(depth)),
-        *("--fuse-pixel-error", str(pixels), "--fuse-min-confidence", str(confidence)),
+        *("--fuse-pixel-error", str(pixels)),
+        *(() if refined else ("--no-fuse-refine",)),
     ]
-    for k, depth, pixels, confidence in SETTINGS
+    for k, depth, pixels, refined in SETTINGS
 }
+
+
+def refined_depths(
+    folder: Path, names: list[str], k: np.ndarray, poses: list[np.ndarray], depths: list
+) -> list[np.ndarray]:
+    """Each frame's depth refined photometrically against the neighbours fusion gives it
+    (``mvs2d_client.photometric``, as ``--fuse`` does before its check)."""
+    greys = [grey_of(data.read_rgb(folder / "rgb" / f"{name}.jpg")) for name in names]
+    stacked = np.stack(poses)
+    refined = []
+    for index, depth in enumerate(depths):
+        neighbours = choose_references(stacked, index, "world_to_camera", FusionSettings.neighbours)
+        views = [(greys[j], k, poses[j]) for j in neighbours]
+        refined.append(refine_depth(np.nan_to_num(depth), greys[index], k, poses[index], views)[0])
+    return refined
 
 
 def thin(points: np.ndarray) -> np.ndarray:
@@ -183,6 +204,12 @@ def methods(
     for threshold in RAW_CONFIDENCES:
         kept = [np.where(c >= threshold, d, 0) for d, c in zip(depths, confidences, strict=True)]
         found[f"raw, confidence >= {threshold:g}"] = (cloud(kept, k, poses_done), 0.0)
+    started = time.perf_counter()
+    refined = refined_depths(folder, [name for name, _ in done], k, poses_done, depths)
+    found["raw, refined photometrically"] = (
+        cloud(refined, k, poses_done),
+        time.perf_counter() - started,
+    )
     for name, options in VARIANTS.items():
         _, seconds = run_client([*scan, "--fuse", *options])
         found[name] = (read_ply_points(out / "fused.ply"), seconds)
@@ -268,16 +295,20 @@ def real_frames(server: list[str], work: Path) -> dict | None:
 
 
 def memory_child(frames: int) -> None:
-    """Fuse ``frames`` frames (a rendered 20-frame sequence's true depth with 1% noise, cycled
-    along a line so that every frame has neighbours) and print the peak RSS (MiB)."""
+    """Fuse ``frames`` frames (a rendered 20-frame sequence's true depth with 1% noise and its
+    images, cycled along a line so that every frame has neighbours; refined first, as by
+    default) and print the peak allocated and the peak RSS (MiB)."""
     sequence = render_sequence(TEST_SEED_BASE + 7008, 20, (480, 640))
     k, base = sequence["intrinsics"], sequence["world_to_camera"]
     rng = np.random.default_rng(0)
     inputs = []
     for i in range(frames):
         pose = base[i % 20].copy()
-        depth = sequence["depths"][i % 20]
-        maps = lambda d=depth: FrameMaps(d * rng.normal(1, 0.01, d.shape), np.ones_like(d), None)  # noqa: E731
+        depth, image = sequence["depths"][i % 20], sequence["images"][i % 20]
+
+        def maps(d: np.ndarray = depth, c: np.ndarray = image) -> FrameMaps:
+            return FrameMaps(d * rng.normal(1, 0.01, d.shape), np.ones_like(d), c)
+
         inputs.append(FusionFrame(f"{i:06d}", k, pose, maps))
     tracemalloc.start()  # numpy reports its buffers to tracemalloc
     with tempfile.TemporaryDirectory() as out:

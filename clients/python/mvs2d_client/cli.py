@@ -271,9 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     fusion.add_argument("--fuse-neighbours", type=whole_number(1), default=defaults.neighbours)
     fusion.add_argument(
         "--fuse-agree",
-        type=whole_number(1),
+        type=whole_number(0),
         default=defaults.min_agreeing,
-        help="neighbours that must agree",
+        help="neighbours that must agree (0: keep every pixel, averaged with those that agree)",
     )
     fusion.add_argument(
         "--fuse-depth-error",
@@ -288,6 +288,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="reprojection distance (pixels) for agreement",
     )
     fusion.add_argument("--fuse-min-confidence", type=share, default=defaults.min_confidence)
+    fusion.add_argument(
+        "--no-fuse-refine",
+        dest="fuse_refine",
+        action="store_false",
+        help="fuse the depth as it is (default: refined photometrically first; needs Pillow)",
+    )
     fusion.add_argument(
         "--mesh-voxel",
         type=positive_number,

@@ -1,6 +1,8 @@
 """Consistency fusion of depth maps into one point cloud (numpy only), streamed frame by frame.
 
-For each frame, every pixel's depth is back-projected, projected into the frame's neighbours (the
+With ``refine`` (the default), each frame's depth is first refined photometrically against the
+same neighbours (:mod:`mvs2d_client.photometric`; it needs each frame's colour). Then, for each
+frame, every pixel's depth is back-projected, projected into the frame's neighbours (the
 scan's reference rule, :func:`mvs2d_client.scene.choose_references`), and the neighbour's own
 depth there is back-projected and projected back. A neighbour *agrees* where that round trip
 lands within ``max_pixel_error`` pixels and ``max_relative_depth`` of the frame's depth. A pixel
@@ -12,6 +14,7 @@ Everything is in the world frame of the given poses and in their unit. Memory: o
 and a bounded window of neighbours' (``window``); points go to disk as they are made.
 """
 
+import tempfile
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -20,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from mvs2d_client.camera import back_project, to_world
+from mvs2d_client.photometric import grey_of, refine_depth
 from mvs2d_client.ply import GREY, PlyWriter
 from mvs2d_client.scene import choose_references
 
@@ -31,7 +35,8 @@ class FusionSettings:
     neighbours: int = 4
     """Views checked per frame, chosen as the scan chooses references."""
     min_agreeing: int = 1
-    """Neighbours that must agree for a pixel to be kept."""
+    """Neighbours that must agree for a pixel to be kept (0: every pixel is kept, averaged with
+    the neighbours that agree: the refinement and the averaging without the filter)."""
     max_relative_depth: float = 0.10
     """|reprojected depth - depth| / depth for agreement."""
     max_pixel_error: float = 4.0
@@ -40,11 +45,14 @@ class FusionSettings:
     """Pixels whose confidence is below are dropped."""
     window: int = 8
     """Frames' maps kept in memory at once (the others are read again when needed)."""
+    refine: bool = True
+    """Refine each frame's depth photometrically against its neighbours first
+    (:mod:`mvs2d_client.photometric`); needs each frame's colour."""
 
     def __post_init__(self) -> None:
-        if self.neighbours < 1 or not 1 <= self.min_agreeing <= self.neighbours:
+        if self.neighbours < 1 or not 0 <= self.min_agreeing <= self.neighbours:
             raise ValueError(
-                f"fusion: need 1 <= min_agreeing ({self.min_agreeing}) <= neighbours "
+                f"fusion: need 0 <= min_agreeing ({self.min_agreeing}) <= neighbours "
                 f"({self.neighbours})"
             )
         if not (self.max_relative_depth > 0 and self.max_pixel_error > 0):
@@ -100,11 +108,21 @@ class FusionReport:
 
 class _MapCache:
     """The maps of at most ``size`` frames, least recently used out first; each frame's depth
-    is read as float64 with NaN as 0 (no depth), once per load."""
+    is read as float64 with NaN as 0 (no depth), once per load. With ``refine_with`` (each
+    frame's neighbour indices) and a ``folder``, a frame's depth is refined photometrically
+    against those neighbours the first time it is loaded and kept in ``folder`` for later loads."""
 
-    def __init__(self, frames: list[FusionFrame], size: int) -> None:
+    def __init__(
+        self,
+        frames: list[FusionFrame],
+        size: int,
+        refine_with: list[list[int]] | None = None,
+        folder: Path | None = None,
+    ) -> None:
         self.frames, self.size = frames, size
+        self.refine_with, self.folder = refine_with, folder
         self.maps: OrderedDict[int, FrameMaps] = OrderedDict()
+        self.greys: OrderedDict[int, np.ndarray] = OrderedDict()
 
     def __getitem__(self, index: int) -> FrameMaps:
         if index in self.maps:
@@ -113,10 +131,42 @@ class _MapCache:
             maps = self.frames[index].read()
             maps.depth = np.nan_to_num(np.asarray(maps.depth, np.float64), nan=0.0)
             _check_sizes(self.frames[index].name, maps)
+            if self.refine_with is not None:
+                maps.depth = self._refined(index, maps)
             self.maps[index] = maps
             if len(self.maps) > self.size:
                 self.maps.popitem(last=False)
         return self.maps[index]
+
+    def _refined(self, index: int, maps: FrameMaps) -> np.ndarray:
+        path = self.folder / f"{index}.npy"  # float32: half the disk, 1e-7 relative
+        if path.is_file():
+            return np.load(path).astype(np.float64)
+        frame, own = self.frames[index], self._grey(index, maps)
+        neighbours = [
+            (self._grey(j), self.frames[j].intrinsics, self.frames[j].world_to_camera)
+            for j in self.refine_with[index]
+        ]
+        depth, _ = refine_depth(
+            maps.depth, own, frame.intrinsics, frame.world_to_camera, neighbours
+        )
+        np.save(path, depth.astype(np.float32))
+        return depth.astype(np.float32).astype(np.float64)
+
+    def _grey(self, index: int, maps: FrameMaps | None = None) -> np.ndarray:
+        """Frame ``index``'s grey image (its maps read where not given), the last ``size`` kept."""
+        if index not in self.greys:
+            colour = (maps or self.frames[index].read()).colour
+            if colour is None:
+                raise ValueError(
+                    f"{self.frames[index].name}: photometric refinement needs the frame's "
+                    "colour image (refine=False fuses without it)"
+                )
+            self.greys[index] = grey_of(colour)
+            if len(self.greys) > self.size:
+                self.greys.popitem(last=False)
+        self.greys.move_to_end(index)
+        return self.greys[index]
 
 
 def _check_sizes(name: str, maps: FrameMaps) -> None:
@@ -154,11 +204,17 @@ def filter_frames(
 ) -> Iterator[FilteredFrame]:
     """Each frame's consistent points, in frame order (see the module docstring)."""
     poses = np.stack([frame.world_to_camera for frame in frames])
-    cache = _MapCache(frames, settings.window)
-    for index, frame in enumerate(frames):
-        neighbours = choose_references(poses, index, "world_to_camera", settings.neighbours)
-        own = cache[index]
-        yield _filter_one(frame, own, [(frames[j], cache[j]) for j in neighbours], settings)
+    neighbours = [
+        choose_references(poses, index, "world_to_camera", settings.neighbours)
+        for index in range(len(frames))
+    ]
+    with tempfile.TemporaryDirectory(prefix="mvs2d-fusion-") as folder:
+        refine_with = neighbours if settings.refine else None
+        cache = _MapCache(frames, settings.window, refine_with, Path(folder))
+        for index, frame in enumerate(frames):
+            own = cache[index]
+            others = [(frames[j], cache[j]) for j in neighbours[index]]
+            yield _filter_one(frame, own, others, settings)
 
 
 def _filter_one(

@@ -164,6 +164,11 @@ def _mesh_or_none(args: argparse.Namespace, scene: Scene) -> TsdfMesh | None:
 
 def _fusion_settings(args: argparse.Namespace) -> FusionSettings:
     """The --fuse-* options; a :class:`UsageError` where they do not fit together."""
+    if (args.fuse or args.mesh) and args.fuse_refine and not scan_outputs.colours_available():
+        raise UsageError(
+            "--fuse refines the depth against the images, which needs Pillow: pip install "
+            "'mvs2d-client[images]', or give --no-fuse-refine"
+        )
     try:
         return FusionSettings(
             neighbours=args.fuse_neighbours,
@@ -172,6 +177,7 @@ def _fusion_settings(args: argparse.Namespace) -> FusionSettings:
             max_pixel_error=args.fuse_pixel_error,
             min_confidence=args.fuse_min_confidence,
             window=max(FusionSettings.window, args.fuse_neighbours + 1),
+            refine=args.fuse_refine,
         )
     except ValueError as err:  # min_agreeing > neighbours: the other fields are checked by type
         raise UsageError(f"{err}: --fuse-agree is over --fuse-neighbours") from None
@@ -202,7 +208,9 @@ def _fuse_scan(
     colour = "colour" if scan_outputs.colours_available() else "grey (no Pillow)"
     print(
         f"fused {report.points} points from {len(frames)} frames into {out / 'fused.ply'} "
-        f"(world frame of the poses, their unit; {colour}, normals; >= {settings.min_agreeing} of "
+        f"(world frame of the poses, their unit; {colour}, normals; "
+        + ("depth refined photometrically; " if settings.refine else "")
+        + f">= {settings.min_agreeing} of "
         f"{settings.neighbours} neighbours within {settings.max_relative_depth:g} relative depth "
         f"and {settings.max_pixel_error:g} px) in {time.monotonic() - started:.1f} s"
         + (f"; {len(missing)} frames not done: {', '.join(missing)}" if missing else "")

@@ -27,10 +27,21 @@ def camera_to_world(frames: int) -> np.ndarray:
     return np.stack(poses)
 
 
-def render_depth(pose: np.ndarray) -> np.ndarray:
-    """[H, W] z-depth (metres) of the room and cube from camera-to-world ``pose``."""
-    v, u = np.mgrid[0 : SIZE[0], 0 : SIZE[1]]
-    rays = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1) @ np.linalg.inv(K).T  # z = 1
+def intrinsics(scale: int = 1) -> np.ndarray:
+    """[3, 3] K for frames ``scale`` times :data:`SIZE` (the same field of view)."""
+    k = K.copy()
+    k[:2, :2] *= scale
+    k[:2, 2] = (k[:2, 2] + 0.5) * scale - 0.5
+    return k
+
+
+def render_depth(pose: np.ndarray, scale: int = 1) -> np.ndarray:
+    """[H, W] z-depth (metres) of the room and cube from camera-to-world ``pose``, at ``scale``
+    times :data:`SIZE`."""
+    height, width = SIZE[0] * scale, SIZE[1] * scale
+    v, u = np.mgrid[0:height, 0:width]
+    k = intrinsics(scale)
+    rays = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1) @ np.linalg.inv(k).T  # z = 1
     directions = rays @ pose[:3, :3].T
     origin = pose[:3, 3]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -41,7 +52,22 @@ def render_depth(pose: np.ndarray) -> np.ndarray:
     far = np.nanmin(np.maximum(low, high), axis=1)
     hits_cube = (near <= far) & (near > 0)
     t = np.where(hits_cube, np.minimum(t, near), t)
-    return t.reshape(SIZE)  # the rays have camera z = 1, so t is the z-depth
+    return t.reshape(height, width)  # the rays have camera z = 1, so t is the z-depth
+
+
+def render_texture(pose: np.ndarray, depth: np.ndarray, scale: int = 1) -> np.ndarray:
+    """[H, W, 3] uint8 image of the surfaces' texture (a function of the world point, so every
+    view sees the same texture where it sees the same point) through ``depth`` from ``pose``."""
+    height, width = depth.shape
+    v, u = np.mgrid[0:height, 0:width]
+    rays = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1) @ np.linalg.inv(intrinsics(scale)).T
+    points = (rays * depth.reshape(-1, 1)) @ pose[:3, :3].T + pose[:3, 3]
+    x, y, z = points.T
+    level = (
+        128 + 60 * np.sin(17 * x + 5 * z) * np.cos(13 * y - 7 * z) + 50 * np.sin(29 * (x + y + z))
+    )
+    grey = np.clip(level, 0, 255).reshape(height, width)
+    return np.repeat(grey[..., None], 3, axis=2).astype(np.uint8)
 
 
 def surface_distance(points: np.ndarray) -> np.ndarray:

@@ -2,6 +2,9 @@
 ``scan --fuse --mesh`` on the sample scene against a live server."""
 
 import re
+import subprocess
+import sys
+from dataclasses import replace
 from pathlib import Path
 
 import box_room
@@ -17,10 +20,11 @@ from mvs2d_client.fusion import FrameMaps, FusionFrame, FusionSettings, fuse
 from mvs2d_client.scene import opencv_world_to_camera
 
 FRAMES = 12
-EXACT = FusionSettings(max_relative_depth=0.01, max_pixel_error=1.0)
+EXACT = FusionSettings(max_relative_depth=0.01, max_pixel_error=1.0, refine=False)
 """Agreement within 1% and 1 px, for exact depth (the defaults, 10% and 4 px, are for
-estimated depth; a mean across an edge may then lie up to 10% of the depth off the surface)."""
-EXACT_OPTIONS = ["--fuse-depth-error", "0.01", "--fuse-pixel-error", "1"]
+estimated depth; a mean across an edge may then lie up to 10% of the depth off the surface).
+Not refined: these frames' colour is a gradient of the image, not the scene's texture."""
+EXACT_OPTIONS = ["--fuse-depth-error", "0.01", "--fuse-pixel-error", "1", "--no-fuse-refine"]
 ON_SURFACE_M = 0.02
 """Fused points of exact depth lie within 2 cm of the surface: a point is the mean of points on
 the surface, off it only where they straddle an edge (within the 1% depth agreement)..."""
@@ -68,17 +72,101 @@ def test_a_frame_no_neighbour_confirms_leaves_no_points(tmp_path: Path) -> None:
     strict = fuse(
         exact_frames(wrong),
         tmp_path / "strict.ply",
-        FusionSettings(min_agreeing=2, max_relative_depth=0.01),
+        FusionSettings(min_agreeing=2, max_relative_depth=0.01, refine=False),
     )
     assert strict.kept[f"{wrong:06d}"] == 0
-    default = fuse(exact_frames(wrong), tmp_path / "fused.ply")
+    default = fuse(exact_frames(wrong), tmp_path / "fused.ply", FusionSettings(refine=False))
     assert default.kept[f"{wrong:06d}"] < 0.01 * pixels
     assert all(default.kept[f"{i:06d}"] > 0.8 * pixels for i in range(FRAMES) if i != wrong)
     exact = fuse(exact_frames(wrong), tmp_path / "exact.ply", EXACT)
     assert exact.kept[f"{wrong:06d}"] < 0.01 * pixels
+    # min_agreeing 0 keeps every pixel with depth (averaged where neighbours agree), wrong or not
+    unfiltered = fuse(exact_frames(wrong), tmp_path / "all.ply", replace(EXACT, min_agreeing=0))
+    assert unfiltered.kept == {f"{i:06d}": pixels for i in range(FRAMES)}
     for name in ("strict.ply", "exact.ply"):
         points, _, _ = read_points(tmp_path / name)
         assert box_room.surface_distance(points.astype(np.float64)).max() < ON_SURFACE_M
+
+
+TEXTURED_SCALE = 4
+"""The textured box room is rendered at 4x :data:`box_room.SIZE` (192 x 256)."""
+
+
+def textured_views(frames: int = 8) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
+    """World-to-camera poses [F, 4, 4], exact depths and grey images of the textured box room."""
+    from mvs2d_client.photometric import grey_of
+
+    poses = box_room.camera_to_world(frames)
+    depths = [box_room.render_depth(pose, TEXTURED_SCALE) for pose in poses]
+    greys = [
+        grey_of(box_room.render_texture(pose, depth, TEXTURED_SCALE))
+        for pose, depth in zip(poses, depths, strict=True)
+    ]
+    return np.linalg.inv(poses), depths, greys
+
+
+@pytest.mark.parametrize("factor", [1.06, 0.95, 1.0])
+def test_photometric_refinement_mends_a_smooth_depth_error(factor: float) -> None:
+    """Depth off by a factor (the network's errors are smooth) comes back to the surface where
+    the texture is seen by the neighbours; exact depth stays; pixels not moved keep their depth."""
+    from mvs2d_client.photometric import refine_depth
+    from mvs2d_client.scene import choose_references
+
+    world_to_camera, depths, greys = textured_views()
+    k, frame = box_room.intrinsics(TEXTURED_SCALE), 6
+    neighbours = choose_references(world_to_camera, frame, "world_to_camera", 4)
+    given = depths[frame] * factor
+    refined, moved = refine_depth(
+        given,
+        greys[frame],
+        k,
+        world_to_camera[frame],
+        [(greys[j], k, world_to_camera[j]) for j in neighbours],
+    )
+    error = np.abs(refined / depths[frame] - 1)
+    assert moved.mean() > 0.75 and np.median(error[moved]) < 0.003, (moved.mean(), np.median(error))
+    assert np.mean(error < 0.01) > 0.75  # the rest: where the neighbours do not see the pixel
+    np.testing.assert_array_equal(refined[~moved], given[~moved])
+
+
+def test_photometric_refinement_leaves_untextured_depth_alone() -> None:
+    from mvs2d_client.photometric import refine_depth
+
+    world_to_camera, depths, greys = textured_views()
+    k, flat = box_room.intrinsics(TEXTURED_SCALE), np.full_like(greys[0], 0.5)
+    given = depths[3] * 1.06
+    refined, moved = refine_depth(
+        given, flat, k, world_to_camera[3], [(flat, k, world_to_camera[j]) for j in (2, 4)]
+    )
+    assert not moved.any()
+    np.testing.assert_array_equal(refined, given)
+
+
+def test_refined_fusion_lies_nearer_the_surface_and_needs_colour(tmp_path: Path) -> None:
+    """Every frame's depth 6% too far (a shared bias the consistency check cannot see): fused
+    as it is, its points lie off the surface; refined first, they come back onto it."""
+    world_to_camera, depths, greys = textured_views()
+    k = box_room.intrinsics(TEXTURED_SCALE)
+    frames = [
+        FusionFrame(
+            f"{i:06d}",
+            k,
+            pose,
+            lambda d=depth, g=grey: FrameMaps(
+                d * 1.06, np.ones_like(d), np.repeat(np.uint8(g * 255)[..., None], 3, 2)
+            ),
+        )
+        for i, (pose, depth, grey) in enumerate(zip(world_to_camera, depths, greys, strict=True))
+    ]
+    distances = {}
+    for refine in (False, True):
+        fuse(frames, tmp_path / f"{refine}.ply", FusionSettings(refine=refine))
+        points, _, _ = read_points(tmp_path / f"{refine}.ply")
+        distances[refine] = np.median(box_room.surface_distance(points.astype(np.float64)))
+    assert distances[False] > 0.05 and distances[True] < 0.01, distances
+    grey_frames = [replace(f, read=lambda f=f: replace(f.read(), colour=None)) for f in frames]
+    with pytest.raises(ValueError, match="000000: photometric refinement needs the frame's colour"):
+        fuse(grey_frames, tmp_path / "grey.ply")
 
 
 def test_fusion_settings_are_checked() -> None:
@@ -224,12 +312,28 @@ def test_scan_mesh_without_open3d_stops_before_any_frame(tmp_path: Path, capsys)
     assert not out.exists()
 
 
+def test_scan_fuse_without_pillow_asks_for_it_or_no_refinement(tmp_path: Path) -> None:
+    """The refinement reads the images: without Pillow (hidden from a child interpreter) the
+    command stops before any frame and names both ways on; --no-fuse-refine passes that check."""
+    hide_pillow = "import sys; sys.modules['PIL'] = None; from mvs2d_client.cli import main; "
+    hide_pillow += "sys.exit(main(sys.argv[1:]))"
+    args = ["--server", "http://127.0.0.1:9", "--retries", "0", "scan", str(EXAMPLE)]
+    args += ["--out", str(tmp_path / "out"), "--pose-convention", "camera_to_world", "--fuse"]
+    run = lambda *extra: subprocess.run(  # noqa: E731
+        [sys.executable, "-c", hide_pillow, *args, *extra], capture_output=True, text=True
+    )
+    refused = run()
+    assert refused.returncode == 2 and "give --no-fuse-refine" in refused.stderr
+    assert "mvs2d-client[images]" in refused.stderr and not (tmp_path / "out").exists()
+    assert "give --no-fuse-refine" not in run("--no-fuse-refine").stderr
+
+
 @pytest.mark.parametrize(
     ("options", "message"),
     [
         (
             ["--fuse", "--fuse-agree", "5"],
-            "fusion: need 1 <= min_agreeing (5) <= neighbours (4): --fuse-agree is over "
+            "fusion: need 0 <= min_agreeing (5) <= neighbours (4): --fuse-agree is over "
             "--fuse-neighbours",
         ),
         (

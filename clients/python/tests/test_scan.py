@@ -142,7 +142,7 @@ def test_resuming_with_other_settings_says_so(server, tmp_path: Path, capsys) ->
         ("--min-confidence", "1.5", "expected a number in [0, 1], got '1.5'"),
         ("--min-depth", "-1", "expected a number > 0, got '-1'"),
         ("--fuse-neighbours", "0", "expected a whole number >= 1, got 0"),
-        ("--fuse-agree", "0", "expected a whole number >= 1, got 0"),
+        ("--fuse-agree", "-1", "expected a whole number >= 0, got -1"),
         ("--fuse-depth-error", "0", "expected a number > 0, got '0'"),
         ("--fuse-pixel-error", "nan", "expected a finite number, got 'nan'"),
         ("--fuse-min-confidence", "-0.1", "expected a number in [0, 1], got '-0.1'"),
