@@ -285,7 +285,7 @@ def test_scan_fuse_on_the_sample_and_resumed(server, tmp_path: Path, capsys) -> 
     args += ["--pose-convention", "camera_to_world", "--fuse"]
     assert main(args) == 0
     first = capsys.readouterr().out
-    assert "4 frames written" in first
+    assert "4 frames written" in first and "depth refined photometrically" in first
     count = int(re.search(r"fused (\d+) points from 4 frames", first)[1])
     assert PlyData.read(str(out / "fused.ply"))["vertex"].count == count
     before = (out / "000001_depth.npy").stat().st_mtime_ns
