@@ -20,6 +20,7 @@ REFERENCE_BASELINE_M = (0.05, 0.6)
 TARGET_BASELINE_M = 0.2
 MAX_REFERENCE_ANGLE_DEG = 20.0
 ORTHONORMAL_TOLERANCE = 1e-3
+LAST_ROW_TOLERANCE = 1e-9
 """The most a pose's rotation may be off orthonormal (max abs of R^T R - I), as the service says."""
 
 
@@ -128,30 +129,49 @@ def read_scannet_folder(
     return Scene(frames, pose_convention, given_unit_scale(unit_scale, how))
 
 
-def pose_problems(poses: np.ndarray) -> list[str | None]:
-    """Per pose of [V, 4, 4], why it cannot place its camera, or None: the service's rule (finite,
-    last row (0, 0, 0, 1), rotation orthonormal within 1e-3 and not a reflection). ScanNet writes
-    ``-inf`` where its tracking was lost."""
+def _pose_measures(poses: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per pose of [V, 4, 4]: finite, last-row error, orthonormality error, determinant (the
+    non-finite ones measured as the identity)."""
     poses = np.asarray(poses, dtype=np.float64)
     finite = np.isfinite(poses).all(axis=(1, 2))
     safe = np.where(finite[:, None, None], poses, np.eye(4))
     last_row = np.abs(safe[:, 3] - (0, 0, 0, 1)).max(axis=1)
     rotations = safe[:, :3, :3]
     orthonormal = np.abs(np.swapaxes(rotations, 1, 2) @ rotations - np.eye(3)).max(axis=(1, 2))
-    determinant = np.linalg.det(rotations)
+    return finite, last_row, orthonormal, np.linalg.det(rotations)
+
+
+def usable_poses(poses: np.ndarray) -> np.ndarray:
+    """[V] bool: which poses of [V, 4, 4] place a camera (:func:`pose_problems` is None)."""
+    finite, last_row, orthonormal, determinant = _pose_measures(poses)
+    return (
+        finite
+        & (last_row <= LAST_ROW_TOLERANCE)
+        & (orthonormal <= ORTHONORMAL_TOLERANCE)
+        & (determinant >= 0)
+    )
+
+
+def pose_problems(poses: np.ndarray) -> list[str | None]:
+    """Per pose of [V, 4, 4], why it cannot place its camera, or None: the service's rule (finite,
+    last row (0, 0, 0, 1), rotation orthonormal within 1e-3 and not a reflection). ScanNet writes
+    ``-inf`` where its tracking was lost."""
+    finite, last_row, orthonormal, determinant = _pose_measures(poses)
     problems: list[str | None] = []
-    for view in range(len(poses)):
-        if not finite[view]:
+    for view, usable in enumerate(usable_poses(poses)):
+        if usable:
+            problems.append(None)
+        elif not finite[view]:
             problems.append("holds NaN or Inf (ScanNet writes -inf where tracking was lost)")
-        elif last_row[view] > 1e-9:
-            problems.append(f"last row must be (0, 0, 0, 1), got {safe[view, 3].tolist()}")
+        elif last_row[view] > LAST_ROW_TOLERANCE:
+            problems.append(
+                f"last row must be (0, 0, 0, 1), got {np.asarray(poses)[view, 3].tolist()}"
+            )
         elif orthonormal[view] > ORTHONORMAL_TOLERANCE:
             error = orthonormal[view]
             problems.append(f"rotation is not orthonormal (max |R^T R - I| = {error:.3g})")
-        elif determinant[view] < 0:
-            problems.append(f"rotation has determinant {determinant[view]:.3g} (a reflection)")
         else:
-            problems.append(None)
+            problems.append(f"rotation has determinant {determinant[view]:.3g} (a reflection)")
     return problems
 
 
@@ -162,7 +182,7 @@ def neighbour_geometry(
     ``index``; poses [V, 4, 4] in ``pose_convention``, translations in pose units. NaN for a frame
     whose pose has a problem (:func:`pose_problems`), and everywhere where frame ``index``'s has."""
     poses = np.asarray(poses, dtype=np.float64)
-    usable = np.array([problem is None for problem in pose_problems(poses)])
+    usable = usable_poses(poses)
     distance, angle = np.full(len(poses), np.nan), np.full(len(poses), np.nan)
     if not usable[index]:
         return distance, angle
