@@ -150,8 +150,9 @@ class _MapCache:
         depth, _ = refine_depth(
             maps.depth, own, frame.intrinsics, frame.world_to_camera, neighbours
         )
-        np.save(path, depth.astype(np.float32))
-        return depth.astype(np.float32).astype(np.float64)
+        stored = depth.astype(np.float32)
+        np.save(path, stored)
+        return stored.astype(np.float64)  # as a later load of it reads
 
     def _grey(self, index: int, maps: FrameMaps | None = None) -> np.ndarray:
         """Frame ``index``'s grey image (its maps read where not given), the last ``size`` kept."""

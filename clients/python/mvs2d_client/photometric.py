@@ -67,19 +67,10 @@ def refine_depth(
     if not neighbours or height < 2 * SCALE * WINDOW or width < 2 * SCALE * WINDOW:
         return depth.copy(), np.zeros(depth.shape, bool)
     small_depth = _block_depth(depth)
-    small_k = _scaled_intrinsics(intrinsics)
-    source = _block_mean(np.asarray(grey, np.float32))
+    source = _Source(small_depth, _block_mean(np.asarray(grey, np.float32)), intrinsics)
     scores = np.stack(
         [
-            _scores(
-                small_depth,
-                source,
-                small_k,
-                world_to_camera,
-                _block_mean(g),
-                _scaled_intrinsics(k),
-                pose,
-            )
+            _scores(source, world_to_camera, _block_mean(g), _scaled_intrinsics(k), pose)
             for g, k, pose in neighbours
         ],
         axis=1,
@@ -93,26 +84,38 @@ def refine_depth(
     return refined, full_accepted
 
 
+class _Source:
+    """What every neighbour's scores need of the frame, at the search's size: its pixels lifted
+    by the depth ``points`` [3, P] (its camera's frame), its grey window means and variances, and
+    where a window has texture and depth."""
+
+    def __init__(self, depth: np.ndarray, grey: np.ndarray, intrinsics: np.ndarray) -> None:
+        """``depth``, ``grey`` [h, w] at the search's size; ``intrinsics`` at the map's size."""
+        self.shape = depth.shape
+        v, u = np.mgrid[0 : depth.shape[0], 0 : depth.shape[1]]
+        rays = np.linalg.inv(_scaled_intrinsics(intrinsics)) @ np.stack(
+            [u.ravel(), v.ravel(), np.ones(u.size)]
+        )
+        self.points = rays * depth.ravel()
+        self.grey = grey
+        self.mean = _box(grey)
+        self.variance = _box(grey * grey) - self.mean**2
+        self.textured = (self.variance > MIN_VARIANCE) & (depth > 0)
+
+
 def _scores(
-    depth: np.ndarray,
-    source: np.ndarray,
-    k_source: np.ndarray,
+    source: _Source,
     source_pose: np.ndarray,
     grey: np.ndarray,
     k_other: np.ndarray,
     other_pose: np.ndarray,
 ) -> np.ndarray:
-    """[STEPS, h, w] float32 NCC of each factor with one neighbour; -1 where it cannot tell
-    (outside the neighbour, no depth, no texture)."""
-    height, width = depth.shape
-    v, u = np.mgrid[0:height, 0:width]
-    rays = np.linalg.inv(k_source) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    """[STEPS, h, w] float32 NCC of each factor with one neighbour (``grey`` and ``k_other`` at
+    the search's size); -1 where it cannot tell (outside the neighbour, no depth, no texture)."""
+    height, width = source.shape
     relative = other_pose @ np.linalg.inv(source_pose)
-    direction = k_other @ relative[:3, :3] @ (rays * depth.ravel())  # [3, P] per unit factor
+    direction = k_other @ relative[:3, :3] @ source.points  # [3, P] per unit factor
     shift = k_other @ relative[:3, 3]
-    source_mean = _box(source)
-    source_var = _box(source * source) - source_mean**2
-    textured = (source_var > MIN_VARIANCE) & (depth > 0)
     out = np.full((STEPS, height, width), -1.0, np.float32)
     for step, factor in enumerate(_FACTORS):
         image = direction * factor + shift[:, None]
@@ -127,9 +130,9 @@ def _scores(
         whole = _box(inside.astype(np.float32)) > 0.999
         mean = _box(sampled)
         var = _box(sampled * sampled) - mean**2
-        covariance = _box(source * sampled) - source_mean * mean
-        ncc = covariance / np.sqrt(np.maximum(source_var * var, 1e-12))
-        usable = whole & textured & (var > MIN_VARIANCE)
+        covariance = _box(source.grey * sampled) - source.mean * mean
+        ncc = covariance / np.sqrt(np.maximum(source.variance * var, 1e-12))
+        usable = whole & source.textured & (var > MIN_VARIANCE)
         out[step] = np.where(usable, ncc, -1.0)
     return out
 
