@@ -14,6 +14,7 @@ Everything is in the world frame of the given poses and in their unit. Memory: o
 and a bounded window of neighbours' (``window``); points go to disk as they are made.
 """
 
+import contextlib
 import tempfile
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
@@ -209,9 +210,14 @@ def filter_frames(
         choose_references(poses, index, "world_to_camera", settings.neighbours)
         for index in range(len(frames))
     ]
-    with tempfile.TemporaryDirectory(prefix="mvs2d-fusion-") as folder:
+    refined_maps = (
+        tempfile.TemporaryDirectory(prefix="mvs2d-fusion-")
+        if settings.refine
+        else contextlib.nullcontext()
+    )
+    with refined_maps as folder:
         refine_with = neighbours if settings.refine else None
-        cache = _MapCache(frames, settings.window, refine_with, Path(folder))
+        cache = _MapCache(frames, settings.window, refine_with, folder and Path(folder))
         for index, frame in enumerate(frames):
             own = cache[index]
             others = [(frames[j], cache[j]) for j in neighbours[index]]

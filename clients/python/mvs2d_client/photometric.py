@@ -19,6 +19,8 @@ size (each covers its 2 x 2 block), so the refined map keeps the network's detai
 as a whole. Defaults measured in docs/fusion.md ("Photometric refinement").
 """
 
+from collections.abc import Iterator
+
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
@@ -68,20 +70,28 @@ def refine_depth(
         return depth.copy(), np.zeros(depth.shape, bool)
     small_depth = _block_depth(depth)
     source = _Source(small_depth, _block_mean(np.asarray(grey, np.float32)), intrinsics)
-    scores = np.stack(
-        [
-            _scores(source, world_to_camera, _block_mean(g), _scaled_intrinsics(k), pose)
-            for g, k, pose in neighbours
-        ],
-        axis=1,
-    )  # [STEPS, N, h, w]
-    best_count = min(BEST_NEIGHBOURS, len(neighbours))
-    score = np.sort(scores, axis=1)[:, -best_count:].mean(axis=1)  # [STEPS, h, w]
+    scores = (
+        _scores(source, world_to_camera, _block_mean(g), _scaled_intrinsics(k), pose)
+        for g, k, pose in neighbours
+    )
+    score = _mean_of_highest(scores, min(BEST_NEIGHBOURS, len(neighbours)))  # [STEPS, h, w]
     log_factor, accepted = _best_factors(score, small_depth > 0)
     full_log = _to_full(log_factor, (height, width))
     full_accepted = _to_full(accepted, (height, width)) & (depth > 0)
     refined = np.where(full_accepted, depth * np.exp(full_log), depth)
     return refined, full_accepted
+
+
+def _mean_of_highest(scores: Iterator[np.ndarray], count: int) -> np.ndarray:
+    """Element by element, the mean of the ``count`` highest of the neighbours' [STEPS, h, w]
+    ``scores`` (each inserted into a sorted list of ``count`` arrays: no stack of them all)."""
+    highest: list[np.ndarray] = []  # highest first, element by element
+    for score in scores:
+        for index, kept in enumerate(highest):
+            highest[index], score = np.maximum(kept, score), np.minimum(kept, score)
+        if len(highest) < count:
+            highest.append(score)
+    return sum(highest[1:], highest[0]) / len(highest)
 
 
 class _Source:
@@ -114,8 +124,8 @@ def _scores(
     the search's size); -1 where it cannot tell (outside the neighbour, no depth, no texture)."""
     height, width = source.shape
     relative = other_pose @ np.linalg.inv(source_pose)
-    direction = k_other @ relative[:3, :3] @ source.points  # [3, P] per unit factor
-    shift = k_other @ relative[:3, 3]
+    direction = (k_other @ relative[:3, :3] @ source.points).astype(np.float32)  # [3, P]
+    shift = (k_other @ relative[:3, 3]).astype(np.float32)  # pixels to 1e-5 in float32
     out = np.full((STEPS, height, width), -1.0, np.float32)
     for step, factor in enumerate(_FACTORS):
         image = direction * factor + shift[:, None]
@@ -156,18 +166,18 @@ def _best_factors(score: np.ndarray, has_depth: np.ndarray) -> tuple[np.ndarray,
 
 
 def _box(image: np.ndarray) -> np.ndarray:
-    """The mean over a :data:`WINDOW` x :data:`WINDOW` window (edges replicated), [h, w]."""
+    """The mean over a :data:`WINDOW` x :data:`WINDOW` window (edges replicated), [h, w] float32:
+    the sum of shifted rows, then of shifted columns (25 terms in [0, 1]: float32 holds them to
+    1e-7, far under :data:`MIN_VARIANCE`)."""
     height, width = image.shape
-    padded = np.pad(np.asarray(image, np.float64), WINDOW // 2, mode="edge")
-    total = np.zeros((height + WINDOW, width + WINDOW))
-    total[1:, 1:] = padded.cumsum(0).cumsum(1)
-    window_sum = (
-        total[WINDOW:, WINDOW:]
-        - total[:height, WINDOW:]
-        - total[WINDOW:, :width]
-        + total[:height, :width]
-    )
-    return (window_sum / WINDOW**2).astype(np.float32)
+    padded = np.pad(np.asarray(image, np.float32), WINDOW // 2, mode="edge")
+    rows = padded[:, :width].copy()
+    for offset in range(1, WINDOW):
+        rows += padded[:, offset : offset + width]
+    total = rows[:height].copy()
+    for offset in range(1, WINDOW):
+        total += rows[offset : offset + height]
+    return total / WINDOW**2
 
 
 def _median(image: np.ndarray) -> np.ndarray:

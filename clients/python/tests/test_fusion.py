@@ -4,6 +4,7 @@
 import re
 import subprocess
 import sys
+import tempfile
 from dataclasses import replace
 from pathlib import Path
 
@@ -142,9 +143,16 @@ def test_photometric_refinement_leaves_untextured_depth_alone() -> None:
     np.testing.assert_array_equal(refined, given)
 
 
-def test_refined_fusion_lies_nearer_the_surface_and_needs_colour(tmp_path: Path) -> None:
+def test_refined_fusion_lies_nearer_the_surface_and_needs_colour(
+    tmp_path: Path, monkeypatch
+) -> None:
     """Every frame's depth 6% too far (a shared bias the consistency check cannot see): fused
-    as it is, its points lie off the surface; refined first, they come back onto it."""
+    as it is, its points lie off the surface; refined first, they come back onto it. The
+    refined maps wait in a temporary folder while fusing, removed after; unrefined, there is
+    none."""
+    temp = tmp_path / "temp"
+    temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
     world_to_camera, depths, greys = textured_views()
     k = box_room.intrinsics(TEXTURED_SCALE)
     frames = [
@@ -159,11 +167,16 @@ def test_refined_fusion_lies_nearer_the_surface_and_needs_colour(tmp_path: Path)
         for i, (pose, depth, grey) in enumerate(zip(world_to_camera, depths, greys, strict=True))
     ]
     distances = {}
+    folders: list[int] = []  # while fusing, each frame: how many folders the fusion made
+    count_folders = lambda _: folders.append(len(list(temp.glob("mvs2d-fusion-*"))))  # noqa: E731
     for refine in (False, True):
-        fuse(frames, tmp_path / f"{refine}.ply", FusionSettings(refine=refine))
+        folders.clear()
+        fuse(frames, tmp_path / f"{refine}.ply", FusionSettings(refine=refine), count_folders)
+        assert set(folders) == {int(refine)}, folders
         points, _, _ = read_points(tmp_path / f"{refine}.ply")
         distances[refine] = np.median(box_room.surface_distance(points.astype(np.float64)))
     assert distances[False] > 0.05 and distances[True] < 0.01, distances
+    assert not list(temp.iterdir())
     grey_frames = [replace(f, read=lambda f=f: replace(f.read(), colour=None)) for f in frames]
     with pytest.raises(ValueError, match="000000: photometric refinement needs the frame's colour"):
         fuse(grey_frames, tmp_path / "grey.ply")
