@@ -11,8 +11,9 @@ given.
 
 A correction that lowers its reference's cost by less than :data:`MIN_COST_DROP` is not made:
 with right poses the first pass's own depth errors still pull the search a few tenths of a
-degree away, and such a turn costs more depth accuracy than it mends. Where no reference is
-turned, the second pass is not needed.
+degree away, and such a turn costs more depth accuracy than it mends. A correction under
+:data:`SMALL_TURN_DEG` must remove :data:`SMALL_TURN_MIN_DROP` of the cost: that is where those
+turns lie. Where no reference is turned, the second pass is not needed.
 
 The search is a pattern search: steps of :data:`STEPS_DEG` along each axis of a rotation vector,
 within :data:`MAX_CORRECTION_DEG` of the given rotation.
@@ -36,6 +37,21 @@ greys unblurred, 4% against 3% on 8 validation sets (two of 24 scenes at each wo
 resolution): refined AbsRel with poses off better or equal on 7 (0.0018 worse on one at
 192x256), with right poses better or equal on all 8; 2% and 5%, on four of the sets, worse
 than 4% on some (by up to 0.0019 and 0.0085)."""
+SMALL_TURN_DEG = 0.5
+"""Corrections smaller than this (degrees) must remove :data:`SMALL_TURN_MIN_DROP` of their
+reference's cost, not :data:`MIN_COST_DROP`. On 8 validation sets (24 scenes of 2 references
+each, two sets at each working resolution from 192x256 to 480x640, the bundled v2.1), of the 384
+searches from right poses 36 found a turn under 0.5 degree that removed 4% or more, 27 of them
+under 10%; of the 384 from poses off by 1 degree / 2 cm, 3 did, each removing over 10%. On the
+real ScanNet frames the turns from ScanNet's own poses are 0.13-0.52 degree removing 1.8-5.0%;
+from perturbed poses one reference of the two turns 0.45-1.15 degree, removing 19-22%."""
+SMALL_TURN_MIN_DROP = 0.10
+"""The least share of its cost a correction under :data:`SMALL_TURN_DEG` must remove. Against
+the 4% rule alone, on those 8 validation sets: refined AbsRel from poses off the same on every
+set, from right poses better or equal on every set (by up to 0.0019); the real frame at
+480x640 with its own poses 0.1158 instead of 0.1255 (no turn; at 288x384 0.0829 instead of
+0.0822), with perturbed poses the same at every working resolution. (Validation on OpenVINO
+fp32, the real frame on cpu/fp32.)"""
 PIXEL_STRIDE = 2
 """The cost is taken over every second source pixel in each direction: 4x fewer points and a
 3.5-4.0x faster search from 288x384 up, and on validation scenes the refined depth within 0.001
@@ -121,7 +137,8 @@ class PhotometricCost:
 def refine_rotation(cost: Callable[[np.ndarray], float], ref_from_source: np.ndarray) -> np.ndarray:
     """The rotation vector (radians) that :func:`turned` applies to ``ref_from_source`` [4, 4] for
     the lowest ``cost`` of a pose (a :class:`PhotometricCost`) the pattern search finds; zero
-    where that is not at least :data:`MIN_COST_DROP` of the given pose's cost lower.
+    where that is not at least :data:`MIN_COST_DROP` of the given pose's cost lower
+    (:data:`SMALL_TURN_MIN_DROP` for a turn under :data:`SMALL_TURN_DEG`).
 
     Every step is a whole number of the finest one, so a candidate is a point of that lattice
     and each is costed once (a search comes back to the point it left at every move)."""
@@ -150,8 +167,11 @@ def refine_rotation(cost: Callable[[np.ndarray], float], ref_from_source: np.nda
                         continue
                     if cost_at(candidate) < costs[point]:
                         point, improved = candidate, True
-    worth_it = costs[point] <= (1 - MIN_COST_DROP) * costs[origin]
-    return np.array(point) * unit if worth_it else np.zeros(3)
+    vector = np.array(point) * unit
+    small = np.degrees(np.linalg.norm(vector)) < SMALL_TURN_DEG
+    least_drop = SMALL_TURN_MIN_DROP if small else MIN_COST_DROP
+    worth_it = costs[point] <= (1 - least_drop) * costs[origin]
+    return vector if worth_it else np.zeros(3)
 
 
 def refined_poses(

@@ -46,10 +46,11 @@ class DepthOptions(BaseModel):
         False,
         description="Refine each reference's rotation by aligning it with the source through "
         "the first pass's depth, then run again (translations kept; a correction only where it "
-        "removes 4% of the photometric difference, and no second pass where none does). For "
-        "poses off by about a degree (SLAM, phone AR): on the synthetic test split at 288x384 "
-        "it takes AbsRel under 1 degree / 2 cm of error from 0.183 to 0.153, and "
-        "that of correct poses from 0.124 to 0.129; at 192x256 it does not pay. The answer "
+        "removes 4% of the photometric difference, 10% for a turn under half a degree, and no "
+        "second pass where none does). For poses off by about a degree (SLAM, phone AR): on the "
+        "synthetic test split at 288x384 it takes AbsRel under 1 degree / 2 cm of error from "
+        "0.183 to 0.152, and that of correct poses from 0.124 to 0.128; at 192x256 it does not "
+        "pay. The answer "
         "gives each correction's angle.",
     )
     format: OutputFormat | None = Field(

@@ -13,6 +13,8 @@ from model_export.data.pose_noise import perturb_references
 from mvs2d_contract import InputError, invert_rigid, scale_intrinsics
 from mvs2d_contract.rotation_refinement import (
     MAX_CORRECTION_DEG,
+    MIN_COST_DROP,
+    SMALL_TURN_MIN_DROP,
     refine_rotation,
     refined_poses,
     rotation_matrix,
@@ -61,12 +63,12 @@ def test_exact_depth_recovers_a_rotation_error() -> None:
 TARGET = np.radians(0.5) * np.array([0.0, 1.0, 0.0])
 
 
-def bowl(share: float) -> Callable[[np.ndarray], float]:
-    """A cost of a pose [4, 4]: 1 at the rotation vector ``TARGET``, ``1 / (1 - share)`` at the
+def bowl(share: float, target: np.ndarray = TARGET) -> Callable[[np.ndarray], float]:
+    """A cost of a pose [4, 4]: 1 at the rotation vector ``target``, ``1 / (1 - share)`` at the
     identity."""
-    steepness = share / (1 - share) / float(TARGET @ TARGET)
+    steepness = share / (1 - share) / float(target @ target)
     return lambda pose: (
-        1 + steepness * float(np.sum((cv2.Rodrigues(pose[:3, :3])[0].ravel() - TARGET) ** 2))
+        1 + steepness * float(np.sum((cv2.Rodrigues(pose[:3, :3])[0].ravel() - target) ** 2))
     )
 
 
@@ -75,6 +77,17 @@ def test_no_turn_that_removes_too_little_of_the_cost() -> None:
     pose as given; one 10% under it, the search goes there."""
     assert np.all(refine_rotation(bowl(0.02), np.eye(4)) == 0)
     np.testing.assert_allclose(refine_rotation(bowl(0.10), np.eye(4)), TARGET, atol=1e-9)
+
+
+def test_a_small_turn_must_remove_more() -> None:
+    """A minimum a quarter of a degree away is taken where it removes 12% of the cost, not where
+    it removes 6%; one a degree away is taken at 6%."""
+    quarter = np.radians(0.25) * np.array([1.0, 0.0, 0.0])
+    whole = np.radians(1.0) * np.array([0.0, 0.0, 1.0])
+    assert SMALL_TURN_MIN_DROP > 0.06 > MIN_COST_DROP
+    assert np.all(refine_rotation(bowl(0.06, quarter), np.eye(4)) == 0)
+    np.testing.assert_allclose(refine_rotation(bowl(0.12, quarter), np.eye(4)), quarter, atol=1e-9)
+    np.testing.assert_allclose(refine_rotation(bowl(0.06, whole), np.eye(4)), whole, atol=1e-9)
 
 
 def test_the_search_costs_each_pose_once() -> None:
