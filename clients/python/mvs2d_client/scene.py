@@ -20,8 +20,9 @@ REFERENCE_BASELINE_M = (0.05, 0.6)
 TARGET_BASELINE_M = 0.2
 MAX_REFERENCE_ANGLE_DEG = 20.0
 ORTHONORMAL_TOLERANCE = 1e-3
-LAST_ROW_TOLERANCE = 1e-9
 """The most a pose's rotation may be off orthonormal (max abs of R^T R - I), as the service says."""
+LAST_ROW_TOLERANCE = 1e-9
+"""The most a pose's last row may be off (0, 0, 0, 1) (max abs), as the service says."""
 
 
 @dataclass
@@ -143,7 +144,13 @@ def _pose_measures(poses: np.ndarray) -> tuple[np.ndarray, ...]:
 
 def usable_poses(poses: np.ndarray) -> np.ndarray:
     """[V] bool: which poses of [V, 4, 4] place a camera (:func:`pose_problems` is None)."""
-    finite, last_row, orthonormal, determinant = _pose_measures(poses)
+    return _usable(*_pose_measures(poses))
+
+
+def _usable(
+    finite: np.ndarray, last_row: np.ndarray, orthonormal: np.ndarray, determinant: np.ndarray
+) -> np.ndarray:
+    """[V] bool from :func:`_pose_measures`."""
     return (
         finite
         & (last_row <= LAST_ROW_TOLERANCE)
@@ -156,9 +163,10 @@ def pose_problems(poses: np.ndarray) -> list[str | None]:
     """Per pose of [V, 4, 4], why it cannot place its camera, or None: the service's rule (finite,
     last row (0, 0, 0, 1), rotation orthonormal within 1e-3 and not a reflection). ScanNet writes
     ``-inf`` where its tracking was lost."""
-    finite, last_row, orthonormal, determinant = _pose_measures(poses)
+    measures = _pose_measures(poses)
+    finite, last_row, orthonormal, determinant = measures
     problems: list[str | None] = []
-    for view, usable in enumerate(usable_poses(poses)):
+    for view, usable in enumerate(_usable(*measures)):
         if usable:
             problems.append(None)
         elif not finite[view]:
