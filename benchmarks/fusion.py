@@ -52,9 +52,7 @@ from model_export.validation import cpu_model  # noqa: E402
 from mvs2d_client import data  # noqa: E402
 from mvs2d_client.camera import back_project, project, to_camera, to_world  # noqa: E402
 from mvs2d_client.cli import main as client_main  # noqa: E402
-from mvs2d_client.fusion import FrameMaps, FusionFrame, FusionSettings, fuse  # noqa: E402
-from mvs2d_client.photometric import grey_of, refine_depth  # noqa: E402
-from mvs2d_client.scene import choose_references  # noqa: E402
+from mvs2d_client.fusion import FrameMaps, FusionFrame, fuse, refined_depths  # noqa: E402
 from service.settings import BUNDLED_MODEL  # noqa: E402
 
 SHARED = Path(os.environ.get("MVS2D_SHARED", ROOT.parent / "shared"))
@@ -79,19 +77,23 @@ VARIANTS = {
 }
 
 
-def refined_depths(
+def refined_scan_depths(
     folder: Path, names: list[str], k: np.ndarray, poses: list[np.ndarray], depths: list
 ) -> list[np.ndarray]:
-    """Each frame's depth refined photometrically against the neighbours fusion gives it
-    (``mvs2d_client.photometric``, as ``--fuse`` does before its check)."""
-    greys = [grey_of(data.read_rgb(folder / "rgb" / f"{name}.jpg")) for name in names]
-    stacked = np.stack(poses)
-    refined = []
-    for index, depth in enumerate(depths):
-        neighbours = choose_references(stacked, index, "world_to_camera", FusionSettings.neighbours)
-        views = [(greys[j], k, poses[j]) for j in neighbours]
-        refined.append(refine_depth(np.nan_to_num(depth), greys[index], k, poses[index], views)[0])
-    return refined
+    """Each frame's depth refined photometrically as ``--fuse`` refines it before its check
+    (``mvs2d_client.fusion.refined_depths``: the same neighbours, the frames' images)."""
+    frames = [
+        FusionFrame(
+            name,
+            k,
+            pose,
+            lambda d=depth, name=name: FrameMaps(
+                d, np.ones_like(d), data.read_rgb(folder / "rgb" / f"{name}.jpg")
+            ),
+        )
+        for name, pose, depth in zip(names, poses, depths, strict=True)
+    ]
+    return list(refined_depths(frames))
 
 
 def thin(points: np.ndarray) -> np.ndarray:
@@ -205,7 +207,7 @@ def methods(
         kept = [np.where(c >= threshold, d, 0) for d, c in zip(depths, confidences, strict=True)]
         found[f"raw, confidence >= {threshold:g}"] = (cloud(kept, k, poses_done), 0.0)
     started = time.perf_counter()
-    refined = refined_depths(folder, [name for name, _ in done], k, poses_done, depths)
+    refined = refined_scan_depths(folder, [name for name, _ in done], k, poses_done, depths)
     found["raw, refined photometrically"] = (
         cloud(refined, k, poses_done),
         time.perf_counter() - started,

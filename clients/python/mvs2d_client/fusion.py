@@ -18,7 +18,7 @@ import contextlib
 import tempfile
 from collections import OrderedDict
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -205,6 +205,29 @@ def filter_frames(
     frames: list[FusionFrame], settings: FusionSettings = FusionSettings()
 ) -> Iterator[FilteredFrame]:
     """Each frame's consistent points, in frame order (see the module docstring)."""
+    with _frame_maps(frames, settings) as (neighbours, cache):
+        for index, frame in enumerate(frames):
+            own = cache[index]
+            others = [(frames[j], cache[j]) for j in neighbours[index]]
+            yield _filter_one(frame, own, others, settings)
+
+
+def refined_depths(
+    frames: list[FusionFrame], settings: FusionSettings = FusionSettings()
+) -> Iterator[np.ndarray]:
+    """Each frame's depth [H, W] float64 (0: none) refined photometrically as fusion refines it
+    before its check (against the same neighbours), in frame order."""
+    with _frame_maps(frames, replace(settings, refine=True)) as (_, cache):
+        for index in range(len(frames)):
+            yield cache[index].depth
+
+
+@contextlib.contextmanager
+def _frame_maps(
+    frames: list[FusionFrame], settings: FusionSettings
+) -> Iterator[tuple[list[list[int]], _MapCache]]:
+    """Each frame's neighbour indices and the frames' map cache (refining where ``settings``
+    say so, its refined maps in a temporary folder while this lasts)."""
     poses = np.stack([frame.world_to_camera for frame in frames])
     neighbours = [
         choose_references(poses, index, "world_to_camera", settings.neighbours)
@@ -217,11 +240,7 @@ def filter_frames(
     )
     with refined_maps as folder:
         refine_with = neighbours if settings.refine else None
-        cache = _MapCache(frames, settings.window, refine_with, folder and Path(folder))
-        for index, frame in enumerate(frames):
-            own = cache[index]
-            others = [(frames[j], cache[j]) for j in neighbours[index]]
-            yield _filter_one(frame, own, others, settings)
+        yield neighbours, _MapCache(frames, settings.window, refine_with, folder and Path(folder))
 
 
 def _filter_one(

@@ -17,7 +17,7 @@ from plyfile import PlyData
 
 from mvs2d_client import data
 from mvs2d_client.cli import main
-from mvs2d_client.fusion import FrameMaps, FusionFrame, FusionSettings, fuse
+from mvs2d_client.fusion import FrameMaps, FusionFrame, FusionSettings, fuse, refined_depths
 from mvs2d_client.scene import opencv_world_to_camera
 
 FRAMES = 12
@@ -147,7 +147,8 @@ def test_refined_fusion_lies_nearer_the_surface_and_needs_colour(
     tmp_path: Path, monkeypatch
 ) -> None:
     """Every frame's depth 6% too far (a shared bias the consistency check cannot see): fused
-    as it is, its points lie off the surface; refined first, they come back onto it. The
+    as it is, its points lie off the surface; refined first (``refined_depths`` gives those
+    maps), they come back onto it. The
     refined maps wait in a temporary folder while fusing, removed after; unrefined, there is
     none."""
     temp = tmp_path / "temp"
@@ -177,6 +178,9 @@ def test_refined_fusion_lies_nearer_the_surface_and_needs_colour(
         distances[refine] = np.median(box_room.surface_distance(points.astype(np.float64)))
     assert distances[False] > 0.05 and distances[True] < 0.01, distances
     assert not list(temp.iterdir())
+    refined = list(refined_depths(frames))  # what fusion fuses, frame by frame
+    errors = [np.median(np.abs(r / d - 1)[d > 0]) for r, d in zip(refined, depths, strict=True)]
+    assert len(refined) == len(frames) and max(errors) < 0.01, errors
     grey_frames = [replace(f, read=lambda f=f: replace(f.read(), colour=None)) for f in frames]
     with pytest.raises(ValueError, match="000000: photometric refinement needs the frame's colour"):
         fuse(grey_frames, tmp_path / "grey.ply")
