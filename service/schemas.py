@@ -35,6 +35,7 @@ class DepthOptions(BaseModel):
     unit_scale: StrictFloat = Field(
         1.0,
         gt=0,
+        allow_inf_nan=False,
         description="Metres per unit of the poses' translations; depth comes back in that unit.",
     )
     working_resolution: tuple[StrictInt, StrictInt] | None = Field(

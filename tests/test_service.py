@@ -390,6 +390,12 @@ def bad_requests() -> list[tuple[str, dict, int, str]]:
         ("bad axes", multipart(good, metadata(axes="unity")), 422, "axes"),
         ("zero unit scale", multipart(good, metadata(unit_scale=0)), 422, "unit_scale"),
         (
+            "NaN unit scale",  # NaN > 0 is false: without the finite check it read "greater than 0"
+            multipart(good, json.dumps(metadata())[:-1] + ', "unit_scale": NaN}'),
+            422,
+            "unit_scale: Input should be a finite number",
+        ),
+        (
             "unknown field",
             multipart(good, metadata(pose_conventon="world_to_camera")),
             422,
