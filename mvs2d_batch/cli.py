@@ -37,7 +37,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--unit-scale", type=parse_unit_scale, help="metres per pose unit, or auto (COLMAP)"
     )
     parser.add_argument("--images", type=Path, help="image folder of a COLMAP model")
-    parser.add_argument("--references", type=whole_number(1), default=2)
+    parser.add_argument(
+        "--references",
+        type=whole_number(1),
+        default=2,
+        help="references per frame, at most (frames given fewer are named in a warning)",
+    )
     parser.add_argument("--model", type=Path, default=BUNDLED_MODEL)
     parser.add_argument("--address", help="a Ray cluster to join (default: start Ray locally)")
     parser.add_argument("--replicas", type=whole_number(1), default=1, help="engines (Ray actors)")

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mvs2d_client import scan_outputs
-from mvs2d_client.scene import choose_references, no_reference_reason
+from mvs2d_client.scene import choose_references, fewer_references_warning, no_reference_reason
 from mvs2d_client.sequence import read_sequence
 
 
@@ -57,12 +57,13 @@ def plan(
             scene, working_resolution, references, refine_rotations, axes, min_confidence
         )
         changes = scan_outputs.settings_changes(target, settings)
-        done = 0
+        done, chosen_counts = 0, {}
         for index, frame in enumerate(scene.frames):
             if scan_outputs.is_done(target, frame.name):
                 done += 1
                 continue
             chosen = choose_references(poses, index, scene.pose_convention, references, unit)
+            chosen_counts[frame.name] = len(chosen)
             if not chosen:
                 reason = no_reference_reason(poses, index, scene.pose_convention, unit)
                 failed.append(f"{folder.name}/{frame.name}: {reason}")
@@ -87,4 +88,7 @@ def plan(
         skipped += done
         if changes and done:
             warnings.append(scan_outputs.settings_warning(target, done, changes))
+        short = fewer_references_warning(chosen_counts, references)
+        if short:
+            warnings.append(f"{folder.name}: {short}")
     return Plan(rows, skipped, failed, warnings)

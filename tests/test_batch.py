@@ -11,6 +11,7 @@ import numpy as np
 from live_server import running_server
 
 from mvs2d_client.cli import main as client_main
+from mvs2d_client.scene import reference_windows
 from service.engine import DepthEngine, EngineOptions
 
 from fixtures import EXAMPLE
@@ -83,6 +84,21 @@ def test_batch_refuses_what_does_not_fit(tmp_path: Path, exported_models) -> Non
     done = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert done.returncode == 2, done.stderr
     assert "working_resolution: height 100 must be a multiple of 32" in done.stderr
+
+
+def test_the_plan_names_frames_given_fewer_references(tmp_path: Path) -> None:
+    """Three frames give each at most two references: asked for three, the plan says so per
+    folder (the CLI prints its warnings before Ray starts); asked for two, it says nothing."""
+    from mvs2d_batch.plan import plan
+
+    folder = small_folder(tmp_path / "room")
+    short = plan([folder], tmp_path / "out", "camera_to_world", None, None, 3)
+    assert [len(json.loads(row["views"])["images"]) for row in short.rows] == [3, 3, 3]
+    assert short.warnings == [
+        "room: 3 of 3 frames got fewer than the 3 references asked: 000000 (2), 000001 (2), "
+        f"000002 (2) (a reference needs {reference_windows()} to its frame)"
+    ]
+    assert plan([folder], tmp_path / "out", "camera_to_world", None, None, 2).warnings == []
 
 
 def test_the_actor_asks_what_the_options_say(tmp_path: Path, exported_models) -> None:

@@ -34,7 +34,7 @@ def _load_matrices(paths: list[Path], size: int) -> np.ndarray:
     [M, size, size]."""
     blocks = []
     for path in paths:
-        values = np.loadtxt(path, ndmin=2)
+        values = data.read_numbers(path)
         if values.shape[1] != size or values.shape[0] % size:
             raise ValueError(
                 f"{path}: expected rows of {size} numbers in blocks of {size}, got {values.shape}"
@@ -247,7 +247,13 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         help="ground-truth depth maps <frame>.png, 16-bit metric mm, for --eval (default FOLDER/depth)",
     )
-    scan.add_argument("--references", type=whole_number(1), default=2, help="references per frame")
+    scan.add_argument(
+        "--references",
+        type=whole_number(1),
+        default=2,
+        help="references per frame, at most: a frame with fewer neighbours that qualify gets "
+        "fewer, and the scan names it (default 2)",
+    )
     scan.add_argument(
         "--concurrency", type=whole_number(1), default=2, help="requests in flight at once"
     )

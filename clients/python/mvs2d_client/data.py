@@ -1,5 +1,5 @@
-"""Files the command line reads and writes: depth PNGs (16-bit millimetres), ``.npy``, previews
-and point clouds (PLY)."""
+"""Files the command line reads and writes: matrices as text, depth PNGs (16-bit millimetres),
+``.npy``, previews and point clouds (PLY)."""
 
 import os
 from pathlib import Path
@@ -9,6 +9,15 @@ import numpy as np
 from mvs2d_client.camera import back_project
 from mvs2d_client.ply import GREY, PlyWriter
 from mvs2d_client.png import encode_png
+
+
+def read_numbers(path: str | Path) -> np.ndarray:
+    """A text file of numbers, rows of equal length (a matrix, or several stacked) -> float64
+    [rows, columns]. Raises ValueError naming the file where it holds anything else."""
+    try:
+        return np.loadtxt(path, ndmin=2)
+    except ValueError as err:
+        raise ValueError(f"{path}: not rows of numbers ({err})") from None
 
 
 def atomic_write(path: Path, data: bytes) -> None:

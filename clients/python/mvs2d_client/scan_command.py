@@ -17,7 +17,12 @@ from mvs2d_client.errors import MVS2DError
 from mvs2d_client.fusion import FilteredFrame, FusionSettings, fuse
 from mvs2d_client.mesh import MeshSettings, TsdfMesh
 from mvs2d_client.metrics import NAMES, depth_metrics
-from mvs2d_client.scene import Scene, choose_references, no_reference_reason
+from mvs2d_client.scene import (
+    Scene,
+    choose_references,
+    fewer_references_warning,
+    no_reference_reason,
+)
 from mvs2d_client.sequence import read_sequence
 from mvs2d_client.usage import UsageError, units_line
 
@@ -63,14 +68,22 @@ def scan_command(args: argparse.Namespace) -> int:
     changes = scan_outputs.settings_changes(out, settings)
     if changes and skipped:
         print(f"warning: {scan_outputs.settings_warning(out, skipped, changes)}", file=sys.stderr)
+    chosen_for = {
+        index: choose_references(
+            poses, index, convention, count=args.references, metres_per_unit=metres_per_unit
+        )
+        for index in todo
+    }
+    short = fewer_references_warning(
+        {frames[index].name: len(chosen) for index, chosen in chosen_for.items()}, args.references
+    )
+    if short:
+        print(f"warning: {short}", file=sys.stderr)
     progress = tqdm(total=len(todo), unit="frame", file=sys.stderr, disable=not todo)
     started = time.monotonic()
 
     def run(index: int):
-        frame = frames[index]
-        chosen = choose_references(
-            poses, index, convention, count=args.references, metres_per_unit=metres_per_unit
-        )
+        frame, chosen = frames[index], chosen_for[index]
         if not chosen:
             reason = no_reference_reason(poses, index, convention, metres_per_unit)
             raise MVS2DError(reason)

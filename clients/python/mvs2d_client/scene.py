@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mvs2d_client.data import read_numbers
 from mvs2d_client.scale import UnitScale, given_unit_scale
 
 POSE_CONVENTIONS = ("world_to_camera", "camera_to_world")
@@ -108,7 +109,7 @@ def read_scannet_folder(
         )
     root = Path(folder)
     depths = root / "depth" if depth_folder is None else Path(depth_folder)
-    k = np.loadtxt(root / "intrinsics.txt", ndmin=2)
+    k = read_numbers(root / "intrinsics.txt")
     if k.shape not in ((3, 3), (4, 4)):
         raise ValueError(f"{root / 'intrinsics.txt'}: expected a 3x3 or 4x4 matrix, got {k.shape}")
     k = k[:3, :3]
@@ -120,7 +121,7 @@ def read_scannet_folder(
         pose_file = root / "pose" / f"{image.stem}.txt"
         if not pose_file.is_file():
             raise FileNotFoundError(f"{image.name} has no pose file {pose_file}")
-        pose = np.loadtxt(pose_file)
+        pose = read_numbers(pose_file)
         if pose.shape != (4, 4):
             raise ValueError(f"{pose_file}: expected a 4x4 matrix, got shape {pose.shape}")
         frames.append(Frame(image.stem, image, k, pose, depth_map_of(depths, image.stem)))
@@ -228,6 +229,27 @@ def choose_references(
     return [int(i) for i in candidates[nearest_target][:count]]
 
 
+def reference_windows() -> str:
+    """What a frame must be to serve as a reference (:func:`choose_references`), in words."""
+    low, high = REFERENCE_BASELINE_M
+    return f"baseline {low:g}-{high:g} m and rotation <= {MAX_REFERENCE_ANGLE_DEG:g} deg"
+
+
+def fewer_references_warning(chosen: dict[str, int], asked: int, listed: int = 5) -> str | None:
+    """One line on the frames that got fewer references than ``asked`` (``chosen``: frame name
+    -> how many :func:`choose_references` found; frames with none fail on their own and are
+    not named here), the first ``listed`` of them by name; None where every frame got them all."""
+    short = sorted(name for name, count in chosen.items() if 0 < count < asked)
+    if not short:
+        return None
+    named = ", ".join(f"{name} ({chosen[name]})" for name in short[:listed])
+    more = f" and {len(short) - listed} more" if len(short) > listed else ""
+    return (
+        f"{len(short)} of {len(chosen)} frames got fewer than the {asked} references asked: "
+        f"{named}{more} (a reference needs {reference_windows()} to its frame)"
+    )
+
+
 def no_reference_reason(
     poses: np.ndarray, index: int, pose_convention: str, metres_per_unit: float
 ) -> str:
@@ -237,8 +259,7 @@ def no_reference_reason(
     if own_problem is not None:
         return f"unusable pose ({own_problem}): no references can be chosen for it"
     distance, angle = neighbour_geometry(poses, index, pose_convention, metres_per_unit)
-    low, high = REFERENCE_BASELINE_M
-    windows = f"baseline {low:g}-{high:g} m and rotation <= {MAX_REFERENCE_ANGLE_DEG:g} deg"
+    windows = reference_windows()
     others = np.delete(np.arange(len(poses)), index)
     others = others[np.isfinite(distance[others])]
     if not len(others):

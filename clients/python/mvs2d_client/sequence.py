@@ -20,6 +20,13 @@ def read_sequence(
     ``images``: a COLMAP model's image folder, default FOLDER/images; ``depths``: ground truth,
     default FOLDER/depth). Raises :class:`UsageError` for options that do not fit the folder."""
     folder = Path(folder)
+    if not folder.is_dir():
+        raise UsageError(f"{folder}: no such folder")
+    if not (folder / "cameras.txt").is_file() and not (folder / "intrinsics.txt").is_file():
+        raise UsageError(
+            f"{folder}: neither a COLMAP text model (cameras.txt, images.txt, points3D.txt) nor "
+            "a ScanNet-style folder (intrinsics.txt, rgb/, pose/)"
+        )
     if depths is not None and not depths.is_dir():
         raise UsageError(f"--depths {depths}: no such folder")
     depths = depths or folder / "depth"

@@ -281,3 +281,23 @@ def test_an_output_it_cannot_write_is_refused_before_the_request(
     assert code == status
     assert message in capsys.readouterr().err
     assert not list(tmp_path.glob("d.*")) and not (tmp_path / "missing").exists()
+
+
+def test_a_camera_file_that_is_not_numbers_is_named(views, tmp_path, capsys) -> None:
+    """A JSON file given as --intrinsics: the error names it (no server runs here)."""
+    pose_files = []
+    for index, pose in enumerate(views["poses"][:2]):
+        pose_files.append(tmp_path / f"pose{index}.txt")
+        np.savetxt(pose_files[-1], pose)
+    command = ["--server", "http://127.0.0.1:9", "--retries", "0", "depth"]
+    command += ["--source", str(views["images"][0]), "--reference", str(views["images"][1])]
+    command += ["--intrinsics", str(EXAMPLE / "metadata.json"), "--pose-convention"]
+    command += [
+        "world_to_camera",
+        "--poses",
+        *map(str, pose_files),
+        "--out",
+        str(tmp_path / "d.png"),
+    ]
+    assert main(command) == 1
+    assert f"{EXAMPLE / 'metadata.json'}: not rows of numbers" in capsys.readouterr().err

@@ -80,6 +80,27 @@ def test_references_are_chosen_by_baseline_and_angle() -> None:
     ]
 
 
+def test_frames_given_fewer_references_than_asked_are_named() -> None:
+    """Frames with none fail on their own and are not counted; the rest short of the count are
+    named with what they got, the first few by name."""
+    assert scene.fewer_references_warning({"a": 2, "b": 2}, 2) is None
+    line = scene.fewer_references_warning({"c": 1, "a": 2, "b": 0, "d": 3}, 3)
+    assert line is not None
+    assert line.startswith("2 of 4 frames got fewer than the 3 references asked: a (2), c (1) (")
+    assert scene.reference_windows() in line
+    many = scene.fewer_references_warning({f"{i:03d}": 1 for i in range(7)}, 2, listed=2)
+    assert many is not None and "000 (1), 001 (1) and 5 more (" in many
+
+
+def test_text_matrices_that_are_not_numbers_name_their_file(tmp_path) -> None:
+    path = tmp_path / "intrinsics.json"
+    path.write_text('{"fx": 500}')
+    with pytest.raises(ValueError, match=r"intrinsics\.json: not rows of numbers \(could not"):
+        data.read_numbers(path)
+    path.write_text("1 2\n3 4\n")
+    np.testing.assert_array_equal(data.read_numbers(path), [[1, 2], [3, 4]])
+
+
 @pytest.mark.parametrize("convention", scene.POSE_CONVENTIONS)
 def test_references_are_the_same_at_every_unit(convention: str) -> None:
     """A trajectory in metres and the same one in units of 1/u m give the same neighbours once

@@ -56,9 +56,10 @@ def test_a_frame_without_a_pose_fails_alone_naming_why(server, tmp_path: Path, c
     out = tmp_path / "out"
     args = ["--server", server.url, "scan", str(folder), "--out", str(out)]
     assert main([*args, "--pose-convention", "camera_to_world"]) == 1
-    printed = capsys.readouterr().out
+    printed, err = capsys.readouterr()
     assert "2 frames written, 0 already done, 1 failed" in printed
     assert "failed 000001: unusable pose (holds NaN or Inf" in printed
+    assert "2 of 3 frames got fewer than the 2 references asked: 000000 (1), 000002 (1)" in err
     assert not (out / "000001_depth.npy").exists() and (out / "000002_depth.npy").is_file()
 
 
@@ -66,6 +67,34 @@ def test_scan_needs_the_pose_convention(tmp_path: Path, capsys) -> None:
     folder = make_scannet_folder(tmp_path / "scene")
     assert main(["scan", str(folder), "--out", str(tmp_path / "o")]) == 2
     assert "give --pose-convention" in capsys.readouterr().err
+
+
+def test_a_folder_that_is_no_sequence_is_a_usage_error(tmp_path: Path, capsys) -> None:
+    folder = make_scannet_folder(tmp_path / "scene")
+    options = ["--out", str(tmp_path / "o"), "--pose-convention", "camera_to_world"]
+    assert main(["scan", str(tmp_path / "missing"), *options]) == 2
+    assert f"{tmp_path / 'missing'}: no such folder" in capsys.readouterr().err
+    assert main(["scan", str(folder / "rgb"), *options]) == 2
+    assert "neither a COLMAP text model (cameras.txt" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_more_references_than_a_frame_has_are_named_before_any_request(
+    tmp_path: Path, capsys
+) -> None:
+    """Three frames can give each at most two: the warning comes before the requests (nothing
+    listens at the URL, so every frame then fails)."""
+    folder = make_scannet_folder(tmp_path / "scene")
+    args = ["--server", "http://127.0.0.1:9", "--retries", "0", "scan", str(folder)]
+    args += ["--out", str(tmp_path / "o"), "--pose-convention", "camera_to_world"]
+    assert main([*args, "--references", "3"]) == 1
+    err = capsys.readouterr().err
+    assert (
+        "warning: 3 of 3 frames got fewer than the 3 references asked: 000000 (2), 000001 (2), "
+        "000002 (2) (a reference needs baseline" in err
+    )
+    assert main([*args, "--references", "2"]) == 1
+    assert "references asked" not in capsys.readouterr().err
 
 
 def test_connection_options_go_before_or_after_the_subcommand() -> None:
