@@ -134,19 +134,23 @@ def _project_view(
     np.less_equal(z, 0, out=outside)
     magnitude = np.abs(z)
     np.copyto(z, MIN_ABS_Z, where=magnitude < MIN_ABS_Z)
-    normal = line_normals(rays, shift) if band.any() else np.zeros((2, rays.shape[1]))
-    off_image = np.empty_like(outside)
+    normal = line_normals(rays, shift) if band.any() else None
+    off_image, below = np.empty_like(outside), np.empty_like(outside)
     point, value = np.empty_like(z), np.empty_like(z)
     for axis, extent in enumerate(size):
         np.multiply(rays[axis], depth, out=point)
         point += shift[axis]
         point /= z
         for k, offset in enumerate(band):
-            np.add(point, offset * normal[axis], out=value)
-            value /= (extent - 1) / 2
+            if offset == 0:  # the line itself: adding 0 * normal would change nothing
+                np.divide(point, (extent - 1) / 2, out=value)
+            else:
+                np.add(point, offset * normal[axis], out=value)
+                value /= (extent - 1) / 2
             value -= 1
-            np.abs(value, out=magnitude)
-            np.greater(magnitude, 1, out=off_image)
+            np.greater(value, 1, out=off_image)  # |value| > 1, without an abs pass
+            np.less(value, -1, out=below)
+            off_image |= below
             np.copyto(value, 2.0, where=off_image)
             if offset == 0:
                 outside |= off_image

@@ -201,6 +201,21 @@ class DepthMaps:
     """Per reference, the angle its rotation was turned by, where the query asked to refine."""
 
 
+def _batched(name: str, batch: list[PreparedInput], keys: dict[bytes, ReferenceKeys]) -> np.ndarray:
+    """The head's input ``name`` for ``batch``, each request's values copied once: from its
+    feed (batch axis of 1), or its references' keys stacked [len(batch), N, c, h, w]. A batch of
+    one request takes its feed as it is."""
+    if name in batch[0].feed:
+        parts = [item.feed[name] for item in batch]
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+    first = keys[batch[0].reference_digests[0]][name]
+    joined = np.empty((len(batch), len(batch[0].reference_digests), *first.shape), first.dtype)
+    for i, item in enumerate(batch):
+        for j, digest in enumerate(item.reference_digests):
+            joined[i, j] = keys[digest][name]
+    return joined
+
+
 class DepthEngine:
     """Loads an mvs2d ONNX model, checks it against the contract, and warms it up once."""
 
@@ -453,17 +468,7 @@ class DepthEngine:
         started = time.perf_counter()
         keys = self._reference_keys(batch)
         keys_done = time.perf_counter()
-        feed = {
-            name: np.concatenate(
-                [
-                    item.feed[name]
-                    if name in item.feed
-                    else np.stack([keys[d][name] for d in item.reference_digests])[None]
-                    for item in batch
-                ]
-            )
-            for name in self.input_names
-        }
+        feed = {name: _batched(name, batch, keys) for name in self.input_names}
         outputs = self.sessions.head.run(self.output_names, feed)
         done = time.perf_counter()
         for item in batch:
