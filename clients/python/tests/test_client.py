@@ -5,6 +5,7 @@ import contextlib
 import os
 import threading
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -253,6 +254,19 @@ def test_refined_rotations_come_back(server, views, capsys, tmp_path) -> None:
     assert "references' rotations refined by " in capsys.readouterr().out
 
 
+def offline_depth_command(views: dict, tmp_path: Path, intrinsics: Path, out: Path) -> list[str]:
+    """``mvs2d-client depth`` for the first two real frames, aimed at a URL where nothing
+    listens (with no retries), their poses written to ``tmp_path``."""
+    pose_files = []
+    for index, pose in enumerate(views["poses"][:2]):
+        pose_files.append(tmp_path / f"pose{index}.txt")
+        np.savetxt(pose_files[-1], pose)
+    command = ["--server", "http://127.0.0.1:9", "--retries", "0", "depth"]
+    command += ["--source", str(views["images"][0]), "--reference", str(views["images"][1])]
+    command += ["--intrinsics", str(intrinsics), "--pose-convention", "world_to_camera"]
+    return [*command, "--poses", *map(str, pose_files), "--out", str(out)]
+
+
 @pytest.mark.parametrize(
     ("out", "status", "message"),
     [
@@ -265,15 +279,7 @@ def test_an_output_it_cannot_write_is_refused_before_the_request(
     views, tmp_path, capsys, out, status, message
 ) -> None:
     """No server runs here: the command must stop before it sends anything."""
-    pose_files = []
-    for index, pose in enumerate(views["poses"][:2]):
-        pose_files.append(tmp_path / f"pose{index}.txt")
-        np.savetxt(pose_files[-1], pose)
-    command = ["--server", "http://127.0.0.1:9", "--retries", "0", "depth"]
-    command += ["--source", str(views["images"][0]), "--reference", str(views["images"][1])]
-    command += ["--intrinsics", str(EXAMPLE / "intrinsics.txt"), "--pose-convention"]
-    command += ["world_to_camera", "--poses", *map(str, pose_files)]
-    command += ["--out", str(tmp_path / out)]
+    command = offline_depth_command(views, tmp_path, EXAMPLE / "intrinsics.txt", tmp_path / out)
     try:
         code = main(command)
     except SystemExit as stopped:  # argparse's refusal of the option
@@ -285,19 +291,6 @@ def test_an_output_it_cannot_write_is_refused_before_the_request(
 
 def test_a_camera_file_that_is_not_numbers_is_named(views, tmp_path, capsys) -> None:
     """A JSON file given as --intrinsics: the error names it (no server runs here)."""
-    pose_files = []
-    for index, pose in enumerate(views["poses"][:2]):
-        pose_files.append(tmp_path / f"pose{index}.txt")
-        np.savetxt(pose_files[-1], pose)
-    command = ["--server", "http://127.0.0.1:9", "--retries", "0", "depth"]
-    command += ["--source", str(views["images"][0]), "--reference", str(views["images"][1])]
-    command += ["--intrinsics", str(EXAMPLE / "metadata.json"), "--pose-convention"]
-    command += [
-        "world_to_camera",
-        "--poses",
-        *map(str, pose_files),
-        "--out",
-        str(tmp_path / "d.png"),
-    ]
-    assert main(command) == 1
-    assert f"{EXAMPLE / 'metadata.json'}: not rows of numbers" in capsys.readouterr().err
+    intrinsics = EXAMPLE / "metadata.json"
+    assert main(offline_depth_command(views, tmp_path, intrinsics, tmp_path / "d.png")) == 1
+    assert f"{intrinsics}: not rows of numbers" in capsys.readouterr().err
