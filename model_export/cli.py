@@ -7,6 +7,7 @@ from pathlib import Path
 
 import torch
 
+from model_export.arguments import output_file
 from model_export.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -69,7 +70,7 @@ def convert_main(argv: list[str] | None = None) -> int:
     sources.add_argument("--official-checkpoint", type=Path, help="model.pth")
     sources.add_argument("--checkpoint", type=Path, help="an mvs2d .safetensors checkpoint")
     parser.add_argument("--variant", required=True, choices=sorted(VARIANTS))
-    parser.add_argument("--out", type=Path, required=True, help="output .safetensors path")
+    parser.add_argument("--out", type=output_file, required=True, help="output .safetensors path")
     parser.add_argument("--fp16", action="store_true", help="store floating tensors as float16")
     args = parser.parse_args(argv)
     if args.official_checkpoint and args.variant not in RELEASE_VARIANTS:

@@ -20,7 +20,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from model_export.checkpoint import load_checkpoint
+from model_export.arguments import named_file, output_file
+from model_export.checkpoint import CheckpointError, load_checkpoint
 from model_export.data.pose_noise import perturb_references
 from model_export.data.synthetic import Framing, SyntheticDataset
 from model_export.inputs import network_inputs
@@ -358,6 +359,25 @@ def _method_rows(
     return rows
 
 
+def _official_spec(text: str) -> tuple[str, Path, str]:
+    """``--official-checkpoint NAME=PATH:VARIANT``."""
+    name, path, variant = named_file(text, ":")
+    if not variant:
+        raise argparse.ArgumentTypeError(f"expected NAME=PATH:VARIANT, got {text!r}")
+    return name, path, variant
+
+
+def _onnx_spec(text: str) -> tuple[str, Path, ExecutionPath]:
+    """``--onnx NAME=PATH[@PROVIDER/PRECISION]`` (default cpu/fp32)."""
+    name, path, execution = named_file(text, "@")
+    provider, slash, precision = (execution or "cpu/fp32").partition("/")
+    if not slash or not provider or not precision:
+        raise argparse.ArgumentTypeError(
+            f"expected NAME=PATH@PROVIDER/PRECISION (e.g. @openvino/bf16), got {text!r}"
+        )
+    return name, path, ExecutionPath(provider, precision)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="mvs2d-eval", description="Depth metrics of models and baselines."
@@ -366,6 +386,7 @@ def main(argv: list[str] | None = None) -> int:
         "--checkpoint",
         action="append",
         default=[],
+        type=named_file,
         metavar="NAME=PATH",
         help="an mvs2d safetensors checkpoint (repeatable)",
     )
@@ -373,6 +394,7 @@ def main(argv: list[str] | None = None) -> int:
         "--official-checkpoint",
         action="append",
         default=[],
+        type=_official_spec,
         metavar="NAME=PATH:VARIANT",
         help="an original release model.pth (repeatable)",
     )
@@ -380,6 +402,7 @@ def main(argv: list[str] | None = None) -> int:
         "--onnx",
         action="append",
         default=[],
+        type=_onnx_spec,
         metavar="NAME=PATH[@PROVIDER/PRECISION]",
         help="an exported model run by onnxruntime on one execution path, as the service runs it "
         "(default cpu/fp32; e.g. @openvino/bf16; repeatable)",
@@ -450,7 +473,7 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="also synthetic rows per scene kind (rooms, clutter)",
     )
-    parser.add_argument("--json", type=Path, help="write the results here too")
+    parser.add_argument("--json", type=output_file, help="write the results here too")
     args = parser.parse_args(argv)
     if args.size:
         try:
@@ -465,21 +488,18 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--scannet {problem}")
 
     methods: list[Method] = []
-    for spec in args.checkpoint:
-        name, _, path = spec.partition("=")
-        methods.append(Method.of_model(name, load_checkpoint(path)))
-    for spec in args.official_checkpoint:
-        name, _, rest = spec.partition("=")
-        path, _, variant = rest.rpartition(":")
-        methods.append(Method.of_model(name, load_official_checkpoint(path, variant)))
-    for spec in args.onnx:
-        name, _, rest = spec.partition("=")
-        path, _, execution = rest.partition("@")
-        provider, _, precision = (execution or "cpu/fp32").partition("/")
+    try:
+        for name, path, _ in args.checkpoint:
+            methods.append(Method.of_model(name, load_checkpoint(path)))
+        for name, path, variant in args.official_checkpoint:
+            methods.append(Method.of_model(name, load_official_checkpoint(path, variant)))
+    except CheckpointError as err:
+        parser.error(str(err))
+    for name, path, execution in args.onnx:
         try:
-            methods.append(Method.of_onnx(name, Path(path), ExecutionPath(provider, precision)))
+            methods.append(Method.of_onnx(name, path, execution))
         except ContractError as err:
-            parser.error(f"--onnx {spec}: {err}")
+            parser.error(f"--onnx {name}={path}@{execution}: {err}")
     if args.refine_rotations:
         methods += [
             replace(m, name=f"{m.name}, rotations refined", predict=rotation_refining(m.predict))

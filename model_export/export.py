@@ -20,6 +20,7 @@ import torch
 from onnx import numpy_helper
 from torch import nn
 
+from model_export.arguments import output_file
 from model_export.checkpoint import CheckpointError, load_checkpoint, read_checkpoint_metadata
 from model_export.config import RELEASE_VARIANTS
 from model_export.evaluation import scannet_folder_problem, scene_count
@@ -281,11 +282,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--variant", choices=sorted(RELEASE_VARIANTS), help="with --official-checkpoint"
     )
-    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--out", type=output_file, required=True)
     parser.add_argument("--training-data", help="what the weights were trained on (metadata)")
     parser.add_argument(
         "--int8",
-        type=Path,
+        type=output_file,
         help="also write an int8 (QDQ) twin here: NNCF, accuracy-controlled on rendered scenes "
         "(minutes); its accuracy is recorded with the validation",
     )

@@ -124,9 +124,21 @@ def read_official_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
         raise CheckpointError(f"checkpoint {path} does not exist") from err
     except Exception as err:  # torch raises many types for truncated or foreign files
         raise CheckpointError(
-            f"cannot read checkpoint {path}: {type(err).__name__}: {err}"
+            f"cannot read checkpoint {path}: {type(err).__name__}: {_load_problem(err)} (read "
+            "with torch.load(weights_only=True): tensors and plain containers only)"
         ) from err
     return as_state_dict(loaded, str(path))
+
+
+def _load_problem(err: Exception) -> str:
+    """The line of a ``torch.load`` error that names the problem, without the advice on
+    ``weights_only`` that torch adds (loading arbitrary objects is what it must not do here)."""
+    text = str(err)
+    marker = "WeightsUnpickler error:"
+    if marker in text:
+        text = text.split(marker, 1)[1]
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return lines[0] if lines else "no message"
 
 
 def as_state_dict(loaded: object, source: str) -> dict[str, torch.Tensor]:

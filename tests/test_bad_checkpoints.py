@@ -111,3 +111,30 @@ def test_convert_command(saved: Path, tmp_path: Path, capsys: pytest.CaptureFixt
     saved.write_bytes(b"not a checkpoint")
     assert convert_main(args) == 2
     assert "cannot read checkpoint" in capsys.readouterr().err
+
+
+def _mains() -> dict[str, object]:
+    from model_export.cli import convert_main
+    from model_export.export import main as export_main
+    from model_export.training.cli import main as train_main
+
+    return {"mvs2d-export": export_main, "mvs2d-convert": convert_main, "mvs2d-train": train_main}
+
+
+@pytest.mark.parametrize(
+    ("command", "args", "option"),
+    [
+        ("mvs2d-export", ["--checkpoint", "any.safetensors"], "--out"),
+        ("mvs2d-export", ["--checkpoint", "any.safetensors", "--out", "m.onnx"], "--int8"),
+        ("mvs2d-convert", ["--checkpoint", "any.safetensors", "--variant", "scannet"], "--out"),
+        ("mvs2d-train", [], "--snapshot"),
+    ],
+)
+def test_an_output_in_a_missing_folder_is_refused_before_any_work(
+    command: str, args: list[str], option: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Each command would have loaded, exported or trained first and failed on the write."""
+    with pytest.raises(SystemExit) as stopped:
+        _mains()[command]([*args, option, str(tmp_path / "missing" / "out.file")])
+    assert stopped.value.code == 2
+    assert f"{option}: the folder {tmp_path / 'missing'} does not exist" in capsys.readouterr().err

@@ -12,6 +12,9 @@ from model_export.evaluation import scannet_folder
 
 from fixtures import EXAMPLE, SCANNET, deterministic_model, needs_shared
 
+NOT_A_MODEL = EXAMPLE / "metadata.json"
+"""A file that exists and is no checkpoint or model."""
+
 
 @needs_shared
 def test_scannet_reader() -> None:
@@ -124,6 +127,26 @@ def test_eval_pan_adds_rows_on_the_same_scenes_with_panning_references(
         (["--synthetic", "1", "--size", "64", "4096"], "--size: 64x4096: width 4096 must be"),
         (["--synthetic", "1", "--pose-noise", "nan,0"], "pose noise must be finite and >= 0"),
         (["--synthetic", "1", "--frames", "2"], "--frames: a source and at least one reference"),
+        (
+            ["--synthetic", "1", "--onnx", "x=/no/such.onnx"],
+            "argument --onnx: no file /no/such.onnx",
+        ),
+        (["--synthetic", "1", "--onnx", f"{NOT_A_MODEL}@cpu/fp32"], "expected NAME=PATH, got"),
+        (["--synthetic", "1", "--onnx", f"x={NOT_A_MODEL}@cpu"], "NAME=PATH@PROVIDER/PRECISION"),
+        (["--synthetic", "1", "--onnx", f"x={NOT_A_MODEL}"], "is not a loadable ONNX model"),
+        (["--synthetic", "1", "--checkpoint", f"x={NOT_A_MODEL}"], "cannot read checkpoint"),
+        (
+            ["--synthetic", "1", "--official-checkpoint", f"x={NOT_A_MODEL}"],
+            "expected NAME=PATH:VARIANT",
+        ),
+        (
+            ["--synthetic", "1", "--official-checkpoint", f"x={NOT_A_MODEL}:scannet"],
+            "UnpicklingError: Unsupported operand",
+        ),
+        (
+            ["--synthetic", "1", "--json", "/no/such/folder/rows.json"],
+            "argument --json: the folder /no/such/folder does not exist",
+        ),
     ],
 )
 def test_eval_refuses_what_it_cannot_run_before_any_scene(

@@ -7,6 +7,7 @@ from dataclasses import fields
 from pathlib import Path
 
 from model_export import training
+from model_export.arguments import output_file
 from model_export.checkpoint import CheckpointError
 from model_export.training.datasets import render_pool
 from model_export.training.loop import snapshot, train
@@ -20,7 +21,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", type=Path, help="TOML file of TrainConfig settings")
     parser.add_argument("--resume", action="store_true", help="continue out_dir/last.pt")
     parser.add_argument(
-        "--snapshot", type=Path, help="only write out_dir/last.pt as fp16 safetensors here"
+        "--snapshot", type=output_file, help="only write out_dir/last.pt as fp16 safetensors here"
     )
     parser.add_argument(
         "--stop-at",
