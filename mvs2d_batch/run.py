@@ -192,7 +192,9 @@ def run(
             "request": request,
         },
         batch_size=FRAMES_PER_BLOCK,
-        concurrency=replicas,
+        compute=ray.data.ActorPoolStrategy(
+            size=replicas
+        ),  # Ray >= 2.51: `concurrency` is deprecated
         num_cpus=threads,
     )
     yield from results.iter_rows()
