@@ -29,17 +29,16 @@ DEFAULT_SERVER = os.environ.get("MVS2D_SERVER", LOCAL_SERVER)
 """Where the service is unless --server says: ``$MVS2D_SERVER``, else the local default."""
 
 
-def _load_matrices(paths: list[Path], size: int) -> np.ndarray:
-    """Text files of one or more size x size matrices (rows of numbers), in order ->
-    [M, size, size]."""
+def _load_poses(paths: list[Path]) -> np.ndarray:
+    """Text files of one or more 4x4 poses (rows of numbers), in order -> [M, 4, 4]."""
     blocks = []
     for path in paths:
         values = data.read_numbers(path)
-        if values.shape[1] != size or values.shape[0] % size:
+        if values.shape[1] != 4 or values.shape[0] % 4:
             raise ValueError(
-                f"{path}: expected rows of {size} numbers in blocks of {size}, got {values.shape}"
+                f"{path}: expected rows of 4 numbers in blocks of 4, got {values.shape}"
             )
-        blocks.append(values.reshape(-1, size, size))
+        blocks.append(values.reshape(-1, 4, 4))
     return np.concatenate(blocks)
 
 
@@ -69,8 +68,8 @@ def _depth_unit_scale(
 def depth_command(args: argparse.Namespace) -> int:
     if not args.out.parent.is_dir():
         raise UsageError(f"--out: the folder {args.out.parent} does not exist")
-    intrinsics = _load_matrices([args.intrinsics], 3)
-    poses = _load_matrices(args.poses, 4)
+    intrinsics = data.read_intrinsics(args.intrinsics)
+    poses = _load_poses(args.poses)
     unit_scale = _depth_unit_scale(args, intrinsics, poses)
     with Client(args.server, timeout=args.timeout, retries=args.retries) as client:
         result = client.depth(
@@ -195,7 +194,10 @@ def build_parser() -> argparse.ArgumentParser:
         "--reference", type=Path, action="append", required=True, help="repeat per reference"
     )
     one.add_argument(
-        "--intrinsics", type=Path, required=True, help="3x3 (shared) or one 3x3 per view"
+        "--intrinsics",
+        type=Path,
+        required=True,
+        help="3x3 or ScanNet's 4x4 (shared by every view), or one 3x3 per view",
     )
     one.add_argument(
         "--poses",

@@ -20,6 +20,20 @@ def read_numbers(path: str | Path) -> np.ndarray:
         raise ValueError(f"{path}: not rows of numbers ({err})") from None
 
 
+def read_intrinsics(path: str | Path) -> np.ndarray:
+    """Intrinsics [M, 3, 3] (pixels) of a text file: one 3x3 matrix, one 3x3 per view stacked,
+    or one 4x4 whose top-left 3x3 is K (ScanNet's ``intrinsic_color.txt``)."""
+    values = read_numbers(path)
+    if values.shape == (4, 4):
+        values = values[:3, :3]
+    if values.shape[1] != 3 or values.shape[0] % 3:
+        raise ValueError(
+            f"{path}: expected a 3x3 or 4x4 matrix, got {values.shape} (or one 3x3 per view, "
+            "stacked)"
+        )
+    return values.reshape(-1, 3, 3)
+
+
 def atomic_write(path: Path, data: bytes) -> None:
     """``data`` into ``path`` by way of ``path.partial``: a reader never sees half a file."""
     temporary = path.with_name(path.name + ".partial")

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mvs2d_client.data import read_numbers
+from mvs2d_client.data import read_intrinsics, read_numbers
 from mvs2d_client.scale import UnitScale, given_unit_scale
 
 POSE_CONVENTIONS = ("world_to_camera", "camera_to_world")
@@ -109,10 +109,13 @@ def read_scannet_folder(
         )
     root = Path(folder)
     depths = root / "depth" if depth_folder is None else Path(depth_folder)
-    k = read_numbers(root / "intrinsics.txt")
-    if k.shape not in ((3, 3), (4, 4)):
-        raise ValueError(f"{root / 'intrinsics.txt'}: expected a 3x3 or 4x4 matrix, got {k.shape}")
-    k = k[:3, :3]
+    k = read_intrinsics(root / "intrinsics.txt")
+    if len(k) != 1:
+        raise ValueError(
+            f"{root / 'intrinsics.txt'}: expected one 3x3 or 4x4 matrix for every frame, got "
+            f"{len(k)} stacked"
+        )
+    k = k[0]
     problem = intrinsics_problem(k)
     if problem:
         raise ValueError(f"{root / 'intrinsics.txt'}: {problem}")

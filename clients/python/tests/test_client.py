@@ -294,3 +294,14 @@ def test_a_camera_file_that_is_not_numbers_is_named(views, tmp_path, capsys) -> 
     intrinsics = EXAMPLE / "metadata.json"
     assert main(offline_depth_command(views, tmp_path, intrinsics, tmp_path / "d.png")) == 1
     assert f"{intrinsics}: not rows of numbers" in capsys.readouterr().err
+
+
+def test_scannets_4x4_intrinsics_are_taken(views, tmp_path, capsys) -> None:
+    """ScanNet's intrinsic_color.txt is 4x4: read as its 3x3 (the command gets as far as the
+    request, which nothing here answers)."""
+    k = np.eye(4)
+    k[:3, :3] = views["K"]
+    np.savetxt(tmp_path / "intrinsic_color.txt", k)
+    intrinsics = tmp_path / "intrinsic_color.txt"
+    assert main(offline_depth_command(views, tmp_path, intrinsics, tmp_path / "d.png")) == 1
+    assert "cannot reach http://127.0.0.1:9" in capsys.readouterr().err

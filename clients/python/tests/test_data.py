@@ -92,6 +92,18 @@ def test_frames_given_fewer_references_than_asked_are_named() -> None:
     assert many is not None and "000 (1), 001 (1) and 5 more (" in many
 
 
+def test_intrinsics_files_take_3x3_stacked_or_scannets_4x4(tmp_path) -> None:
+    k = np.array([[500.0, 0, 320], [0, 510, 240], [0, 0, 1]])
+    path = tmp_path / "intrinsic_color.txt"
+    np.savetxt(path, np.block([[k, np.zeros((3, 1))], [np.zeros((1, 3)), np.ones((1, 1))]]))
+    np.testing.assert_array_equal(data.read_intrinsics(path), k[None])
+    np.savetxt(path, np.concatenate([k, 2 * k]))
+    np.testing.assert_array_equal(data.read_intrinsics(path), [k, 2 * k])
+    np.savetxt(path, k[:2])
+    with pytest.raises(ValueError, match=r"expected a 3x3 or 4x4 matrix, got \(2, 3\)"):
+        data.read_intrinsics(path)
+
+
 def test_text_matrices_that_are_not_numbers_name_their_file(tmp_path) -> None:
     path = tmp_path / "intrinsics.json"
     path.write_text('{"fx": 500}')
