@@ -192,9 +192,8 @@ def run(
             "request": request,
         },
         batch_size=FRAMES_PER_BLOCK,
-        compute=ray.data.ActorPoolStrategy(
-            size=replicas
-        ),  # Ray >= 2.51: `concurrency` is deprecated
+        # a fixed pool of actors (Ray >= 2.51 deprecates `concurrency=` for this)
+        compute=ray.data.ActorPoolStrategy(size=replicas),
         num_cpus=threads,
     )
     yield from results.iter_rows()

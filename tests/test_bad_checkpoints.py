@@ -1,5 +1,6 @@
 """Checkpoints that are not what they claim are refused with a message that says why."""
 
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -113,7 +114,7 @@ def test_convert_command(saved: Path, tmp_path: Path, capsys: pytest.CaptureFixt
     assert "cannot read checkpoint" in capsys.readouterr().err
 
 
-def _mains() -> dict[str, object]:
+def _mains() -> dict[str, Callable[[list[str]], int]]:
     from model_export.cli import convert_main
     from model_export.export import main as export_main
     from model_export.training.cli import main as train_main
