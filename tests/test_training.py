@@ -35,8 +35,9 @@ V2_SETTINGS = {
     "pose_noise_degrees": 2.0,
     "pose_noise_metres": 0.05,
     "framings": "64x64, 64x64@128x128",
+    "depth_loss": "relative",
 }
-"""Weights v2's training: schedule, pose noise and windows of larger frames."""
+"""Weights v2's training: schedule, pose noise, windows of larger frames and the relative loss."""
 
 
 @pytest.mark.parametrize("schedule", [{}, V2_SETTINGS], ids=["v1", "v2-settings"])
@@ -62,7 +63,7 @@ def test_a_resumed_run_equals_an_uninterrupted_one(tmp_path: Path, schedule: dic
     # the weights say how they were trained: framings, pose noise and schedule
     recipe = (
         "(framings 64x64, 64x64@128x128; reference poses perturbed by up to 2 deg and 5 cm; "
-        "lr 0.0002 cosine)"
+        "relative depth loss; lr 0.0002 cosine)"
         if schedule
         else "(64x64 frames; lr 0.0002 constant)"
     )
@@ -98,6 +99,20 @@ def test_training_lowers_the_loss_on_a_fixed_batch(tmp_path: Path) -> None:
     assert losses[-1] < 0.7 * losses[0], json.dumps(losses)
 
 
+def test_the_relative_loss_is_the_error_abs_rel_averages() -> None:
+    """Near and far pixels off by the same fraction weigh the same in ``relative``; in ``l1``
+    the far one weighs its depth's worth more; pixels without ground truth weigh nothing."""
+    from model_export.config import get_config
+    from model_export.mvs2d import MVS2D
+    from model_export.training.objective import depth_loss
+
+    model = MVS2D(get_config("scannet"))
+    target = torch.tensor([1.0, 5.0, 0.0]).reshape(1, 1, 1, 3)
+    outputs = {"depth": torch.tensor([1.1, 5.5, 3.0]).reshape(1, 1, 1, 3)}
+    assert depth_loss(outputs, target, model).item() == pytest.approx((0.1 + 0.5) / 2)
+    assert depth_loss(outputs, target, model, "relative").item() == pytest.approx(0.1)
+
+
 def test_config_file_and_flags(tmp_path: Path) -> None:
     path = tmp_path / "run.toml"
     path.write_text("steps = 7\nheight = 96\n")
@@ -125,6 +140,11 @@ def test_config_file_and_flags(tmp_path: Path) -> None:
         (["--min-lr-ratio", "1.5"], "min_lr_ratio must be in [0, 1], got 1.5"),
         (["--height", "100"], "height 100 must be a multiple of 32 in [64, 2048]"),
         (["--precision", "fp8"], "precision must be one of ('fp32', 'bf16', 'auto'), got 'fp8'"),
+        (["--depth-loss", "l2"], "depth_loss must be one of ('l1', 'relative'), got 'l2'"),
+        (
+            ["--variant", "dtu", "--depth-loss", "relative"],
+            "depth_loss 'relative' does not go with dtu's confidence head",
+        ),
         (["--variant", "nope"], "unknown variant 'nope'"),
         (["--config", "missing.toml"], "No such file or directory: 'missing.toml'"),
         (["--stop-at", "-1"], "argument --stop-at: expected a whole number >= 1, got '-1'"),

@@ -131,7 +131,7 @@ def train(config: TrainConfig, resume: bool = False, stop_at: int | None = None)
             device.type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None
         ):
             outputs = network(source, references, sampling)
-        loss = depth_loss(outputs, target, model)
+        loss = depth_loss(outputs, target, model, config.depth_loss)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

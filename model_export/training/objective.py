@@ -45,9 +45,11 @@ def pose_augment(
 
 
 def depth_loss(
-    outputs: dict[str, torch.Tensor], target: torch.Tensor, model: MVS2D
+    outputs: dict[str, torch.Tensor], target: torch.Tensor, model: MVS2D, kind: str = "l1"
 ) -> torch.Tensor:
-    """L1 (or Laplacian, with the head) over pixels whose ground truth is in the depth range.
+    """The mean error over pixels whose ground truth is in the depth range: ``kind`` ``l1``
+    |d - gt| (Laplacian, with the confidence head) or ``relative`` |d - gt| / gt
+    (``TrainConfig.depth_loss``).
 
     target: [B, 1, H, W] in the model's depth unit (0 = no ground truth).
     """
@@ -55,6 +57,8 @@ def depth_loss(
     valid = (target >= config.min_depth) & (target <= config.max_depth)
     depth = outputs["depth"].float()
     error = (depth - target).abs()
+    if kind == "relative":
+        error = error / torch.where(valid, target, 1.0)
     if config.confidence_head:
         low, high = CONFIDENCE_CLAMP.get(config.variant, DEFAULT_CONFIDENCE_CLAMP)
         scale = outputs["log_uncertainty"].float().exp().clamp(low, high)

@@ -37,6 +37,8 @@ def recipe(config: TrainConfig) -> str:
             f"reference poses perturbed by up to {config.pose_noise_degrees:g} deg and "
             f"{config.pose_noise_metres * 100:g} cm"
         )
+    if config.depth_loss != "l1":
+        parts.append(f"{config.depth_loss} depth loss")
     parts.append(f"lr {config.learning_rate:g} {config.lr_schedule}")
     return "; ".join(parts)
 

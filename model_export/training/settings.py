@@ -11,6 +11,7 @@ from model_export.training.precision import PRECISIONS
 from mvs2d_contract.onnx_io import side_problem
 
 LR_SCHEDULES = ("constant", "cosine")
+DEPTH_LOSSES = ("l1", "relative")
 LEAST_COUNTS = {
     "steps": 0,
     "batch_size": 1,
@@ -38,6 +39,10 @@ class TrainConfig:
     ``min_lr_ratio`` x the rate at ``steps`` (a function of the step: resuming keeps it)."""
     warmup_steps: int = 0
     min_lr_ratio: float = 0.05
+    depth_loss: str = "l1"
+    """``l1``: |d - gt| in the depth unit (a far pixel's error weighs more than a near one's of
+    the same relative size), or ``relative``: |d - gt| / gt, the per-pixel error AbsRel averages
+    (not for variants with the confidence head, whose Laplacian scale is in depth units)."""
     pose_noise_degrees: float = 0.0
     """Augmentation: each training reference is turned by up to this many degrees..."""
     pose_noise_metres: float = 0.0
@@ -91,6 +96,13 @@ class TrainConfig:
                 raise ValueError(f"{name} must be a whole number >= {least}, got {value!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
+        if self.depth_loss not in DEPTH_LOSSES:
+            raise ValueError(f"depth_loss must be one of {DEPTH_LOSSES}, got {self.depth_loss!r}")
+        if self.depth_loss == "relative" and get_config(self.variant).confidence_head:
+            raise ValueError(
+                f"depth_loss 'relative' does not go with {self.variant}'s confidence head "
+                "(its Laplacian scale is in depth units): use 'l1'"
+            )
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {self.precision!r}")
         if not 0 < self.learning_rate < math.inf:
