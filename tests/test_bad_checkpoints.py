@@ -115,11 +115,17 @@ def test_convert_command(saved: Path, tmp_path: Path, capsys: pytest.CaptureFixt
 
 
 def _mains() -> dict[str, Callable[[list[str]], int]]:
+    from model_export.averaging import main as average_main
     from model_export.cli import convert_main
     from model_export.export import main as export_main
     from model_export.training.cli import main as train_main
 
-    return {"mvs2d-export": export_main, "mvs2d-convert": convert_main, "mvs2d-train": train_main}
+    return {
+        "mvs2d-export": export_main,
+        "mvs2d-convert": convert_main,
+        "mvs2d-train": train_main,
+        "mvs2d-average": average_main,
+    }
 
 
 @pytest.mark.parametrize(
@@ -129,6 +135,7 @@ def _mains() -> dict[str, Callable[[list[str]], int]]:
         ("mvs2d-export", ["--checkpoint", "any.safetensors", "--out", "m.onnx"], "--int8"),
         ("mvs2d-convert", ["--checkpoint", "any.safetensors", "--variant", "scannet"], "--out"),
         ("mvs2d-train", [], "--snapshot"),
+        ("mvs2d-average", [__file__, __file__], "--out"),  # inputs must exist: any file does
     ],
 )
 def test_an_output_in_a_missing_folder_is_refused_before_any_work(
