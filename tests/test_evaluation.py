@@ -63,8 +63,8 @@ def test_eval_runs_an_exported_model_on_an_execution_path(tmp_path: Path, capsys
     args += ["--frames", "0", "1", "2", "--pose-convention", "camera_to_world", "--json", str(out)]
     assert eval_main(args) == 0
     assert "| bundled (cpu/fp32) | room at 192x256 |" in capsys.readouterr().out
-    # the bundled model (v2.1) on its sample scene: AbsRel 0.045 at its training size (the default here)
-    assert abs(json.loads(out.read_text())[0]["abs_rel"] - 0.0450) < 0.002
+    # the bundled model (v2.2) on its sample scene: AbsRel 0.047 at its training size (the default here)
+    assert abs(json.loads(out.read_text())[0]["abs_rel"] - 0.0474) < 0.002
     with pytest.raises(SystemExit) as stopped:
         eval_main([*args[2:], "--onnx", f"bundled={BUNDLED_MODEL}@cpu/bf16"])
     assert stopped.value.code == 2

@@ -120,7 +120,7 @@ def bundled() -> DepthEngine:
 def test_the_second_pass_mends_poses_off_by_a_degree(bundled: DepthEngine) -> None:
     """The bundled model on the sample room, its references perturbed by 1 degree and 2 cm (as
     ``mvs2d-eval --pose-noise 1,0.02`` does, six seeds): refining lowers AbsRel against the true
-    depth for every seed and its mean by over a fifth (measured: 0.121 -> 0.085), and reports
+    depth for every seed and its mean by over a fifth (measured: 0.120 -> 0.087), and reports
     each reference's turn."""
     f = example_views((0, 1, 2))
     world_to_camera = invert_rigid(f["poses"])
