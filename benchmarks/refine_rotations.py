@@ -7,8 +7,10 @@ perturbed by 1 degree / 2 cm (as ``mvs2d-eval --pose-noise 1,0.02``), side by si
 
 Prints the CPU first, then per working resolution and case the median seconds end to end, the
 search (``refine``) and the inference, over the repeats and seeds (after one untimed round),
-and each case's ratio to the plain request; where the poses are right the search usually turns
-nothing and the second pass is skipped, which the count of second passes shows. Not part of CI (this machine is noisy:
+and each case's ratio to the plain request, and how many requests turned a reference. Where the
+poses are right the search usually turns nothing and the second pass is skipped; from twice
+288x384's pixels up (480x640) the first pass and the search run at about 288x384 and the pass at
+the working resolution always follows. Not part of CI (this machine is noisy:
 compare numbers within one run only).
 """
 
@@ -70,7 +72,7 @@ def main() -> None:
     }
     for text in args.resolutions.split(","):
         size = tuple(int(v) for v in text.split("x"))
-        times = {name: {"total": [], "refine": [], "inference": [], "second": 0} for name in cases}
+        times = {name: {"total": [], "refine": [], "inference": [], "turned": 0} for name in cases}
         for repeat in range(-1, args.repeats):  # -1: warm-up (a new input shape compiles)
             for name, runs in cases.items():  # interleaved, so that drift hits every case
                 for poses, refine in runs:
@@ -91,16 +93,16 @@ def main() -> None:
                     row["total"].append(time.perf_counter() - started)
                     row["refine"].append(maps.timings.get("refine", 0.0))
                     row["inference"].append(maps.timings["inference"])
-                    row["second"] += any(a > 0 for a in maps.rotation_corrections_deg or [])
+                    row["turned"] += any(a > 0 for a in maps.rotation_corrections_deg or [])
         base = statistics.median(times["plain"]["total"])
         print(f"\n{text} (640x480 request, 2 references), medians over repeats x poses:")
-        print("case | end to end s | x plain | refine s | inference s | second passes")
+        print("case | end to end s | x plain | refine s | inference s | turned a reference")
         for name, row in times.items():
             total = statistics.median(row["total"])
             print(
                 f"{name} | {total:.3f} | {total / base:.2f} | "
                 f"{statistics.median(row['refine']):.3f} | "
-                f"{statistics.median(row['inference']):.3f} | {row['second']}/{len(row['total'])}"
+                f"{statistics.median(row['inference']):.3f} | {row['turned']}/{len(row['total'])}"
             )
 
 

@@ -31,7 +31,7 @@ from model_export.official import load_official_checkpoint
 from model_export.plane_sweep import plane_sweep_depth
 from mvs2d_contract import POSE_CONVENTIONS, ContractError, scale_intrinsics, to_world_to_camera
 from mvs2d_contract.onnx_io import ModelMetadata, graph_feed, load_model, parse_sizes
-from mvs2d_contract.rotation_refinement import refined_poses
+from mvs2d_contract.rotation_refinement import first_pass_resolution, refined_poses
 from mvs2d_contract.runtime import (
     ExecutionPath,
     PathUnavailable,
@@ -166,19 +166,32 @@ def onnx_predictor(
 
 def rotation_refining(predict: Predictor) -> Predictor:
     """``predict`` run twice, each reference's rotation refined in between through the first
-    pass's depth, as the service does with ``refine_rotations`` (once where none is turned)."""
+    pass's depth, as the service does with ``refine_rotations``: once where none is turned, and
+    the first pass and the search at :func:`first_pass_resolution` of the working size (the
+    views area-downsampled, the intrinsics scaled), the second pass then always at the working
+    size."""
 
     def refined(source, references, intrinsics, ref_from_source) -> torch.Tensor:
-        first = predict(source, references, intrinsics, ref_from_source)
-        depth = first[0, 0].float().numpy()
+        size = tuple(source.shape[-2:])
+        first_size = first_pass_resolution(size)
+        if first_size == size:
+            views = source, references, intrinsics
+        else:
+            k = scale_intrinsics(intrinsics.double().numpy(), size, first_size)
+            views = (
+                F.interpolate(source, size=first_size, mode="area"),
+                F.interpolate(references[0], size=first_size, mode="area")[None],
+                torch.from_numpy(k).float(),
+            )
+        first = predict(*views, ref_from_source)
         poses, angles = refined_poses(
-            source[0].numpy(),
-            list(references[0].numpy()),
-            intrinsics[0].double().numpy(),
+            views[0][0].numpy(),
+            list(views[1][0].numpy()),
+            views[2][0].double().numpy(),
             ref_from_source[0].double().numpy(),
-            depth,
+            first[0, 0].float().numpy(),
         )
-        if not np.any(angles > 0):
+        if first_size == size and not np.any(angles > 0):
             return first
         return predict(source, references, intrinsics, torch.from_numpy(poses).float()[None])
 

@@ -68,6 +68,21 @@ def side_problem(name: str, value: int) -> str | None:
     return None
 
 
+def default_working_resolution(source_size: tuple[int, int], pixel_budget: int) -> tuple[int, int]:
+    """(H, W), multiples of 32, with about ``pixel_budget`` pixels and the source's aspect.
+
+    >>> default_working_resolution((480, 640), 192 * 256)
+    (192, 256)
+    >>> default_working_resolution((500, 741), 192 * 256)
+    (192, 288)
+    """
+    height, width = source_size
+    aspect = height / width
+    h = max(MIN_SIDE, int(round(np.sqrt(pixel_budget * aspect) / SIZE_MULTIPLE)) * SIZE_MULTIPLE)
+    w = max(MIN_SIDE, int(round(h / aspect / SIZE_MULTIPLE)) * SIZE_MULTIPLE)
+    return min(h, MAX_SIDE), min(w, MAX_SIDE)
+
+
 def parse_sizes(text: str) -> list[tuple[int, int]]:
     """``"192x256,480x640"`` -> [(192, 256), (480, 640)] working sizes (H, W); raises ValueError
     naming the first that is not HxW or breaks :func:`side_problem`."""
@@ -200,7 +215,7 @@ class ModelMetadata:
     @property
     def default_resolution(self) -> tuple[int, int]:
         """(H, W) of the default working resolution for a 4:3 source; its pixel count is the
-        budget for other aspects (``service.preprocess.default_working_resolution``)."""
+        budget for other aspects (:func:`default_working_resolution`)."""
         chosen = self.working_resolution.get("chosen")
         return (int(chosen[0]), int(chosen[1])) if chosen else self.training_resolution
 

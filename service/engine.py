@@ -12,7 +12,10 @@ attention; one sent encoded (the HTTP layer's JPEG/PNG bytes) is not even decode
 
 A query may ask for its references' rotations to be refined (``refine_rotations``): the first
 pass's depth feeds ``mvs2d_contract.rotation_refinement``, and :meth:`DepthEngine.second_pass`
-prepares the head again with the refined poses (the references' keys do not depend on them).
+prepares the head again with the refined poses (the references' keys do not depend on them). At
+working resolutions of twice 288x384's pixels and more, the first pass and the search run at
+about 288x384 and the second pass at the working resolution
+(``rotation_refinement.first_pass_resolution``).
 """
 
 import hashlib
@@ -21,6 +24,7 @@ import os
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import onnx
@@ -45,6 +49,7 @@ from mvs2d_contract import (
 from mvs2d_contract.onnx_io import (
     DEPTH_UNITS,
     check_signature,
+    default_working_resolution,
     head_inputs,
     load_model,
     map_outputs,
@@ -52,7 +57,7 @@ from mvs2d_contract.onnx_io import (
     sampling_names,
 )
 from mvs2d_contract.poses import Axes, PoseConvention
-from mvs2d_contract.rotation_refinement import refined_poses
+from mvs2d_contract.rotation_refinement import first_pass_resolution, refined_poses
 from mvs2d_contract.runtime import (
     ModelSessions,
     PathChoice,
@@ -64,7 +69,6 @@ from service.images import EncodedImage, decode
 from service.preprocess import (
     check_working_resolution,
     checked_image,
-    default_working_resolution,
     resize_output,
     write_view,
 )
@@ -137,20 +141,25 @@ class DepthQuery:
     refine_rotations: bool = False
     """Run twice: the references' rotations refined through the first pass's depth
     (``mvs2d_contract.rotation_refinement``). For poses off by about a degree; once where no
-    correction is worth making."""
+    correction is worth making, unless the first pass ran at a coarser size
+    (``first_pass_resolution``)."""
 
 
 @dataclass(frozen=True)
 class Cameras:
-    """What a second pass needs to refine the references' rotations: every view at the working
-    resolution and its intrinsics there, and the poses the first pass used."""
+    """What a second pass needs to refine the references' rotations: every view at the first
+    pass's resolution (the working one, or a coarser one: ``final``) and its intrinsics there,
+    and the poses the first pass used."""
 
     reference_views: list[np.ndarray]
     """N images [3, H, W] float32 in [0, 1]."""
     intrinsics: np.ndarray
-    """[N+1, 3, 3] pixels at the working resolution, source first."""
+    """[N+1, 3, 3] pixels at the first pass's resolution, source first."""
     ref_from_source: np.ndarray
     """[N, 4, 4] in the model's depth unit."""
+    final: "FinalPass | None" = None
+    """Where the first pass runs at a smaller size than the working resolution
+    (``mvs2d_contract.rotation_refinement.first_pass_resolution``): the pass that follows."""
 
 
 @dataclass
@@ -181,6 +190,30 @@ class PreparedInput:
     def shape_key(self) -> tuple[tuple[int, ...], ...]:
         """Requests with equal keys can share one batched inference."""
         return tuple(v.shape for v in self.feed.values())
+
+
+class FinalPass(NamedTuple):
+    """The pass at the working resolution after a first pass at a smaller size: its inputs
+    (with the poses as given) and its views' intrinsics [N+1, 3, 3] there, to build its
+    sampling again from the refined poses."""
+
+    item: PreparedInput
+    intrinsics: np.ndarray
+
+
+@dataclass(frozen=True)
+class _CheckedViews:
+    """A request's views and cameras once checked, before any resizing."""
+
+    source_image: np.ndarray
+    source_white: float
+    references: list["CheckedReference"]
+    intrinsics: np.ndarray
+    """[N+1, 3, 3] in pixels of each view's own image."""
+    image_sizes: list[tuple[int, int]]
+    """(h, w) of each view's own image, source first."""
+    relative: np.ndarray | None
+    """[N, 4, 4] ref_from_source in the model's unit (None: a model without references)."""
 
 
 @dataclass
@@ -308,7 +341,11 @@ class DepthEngine:
         self.estimate(DepthQuery(image, [image] * (views - 1), k, poses, "world_to_camera"))
 
     def prepare(self, query: DepthQuery) -> PreparedInput:
-        """Validate and convert one request to network inputs at the working resolution."""
+        """Validate and convert one request to network inputs at the working resolution. Where
+        the query refines rotations at a working resolution far above the first pass's
+        (``mvs2d_contract.rotation_refinement.first_pass_resolution``), the item is that first
+        pass, at the smaller size, and :meth:`second_pass` gives the one at the working
+        resolution."""
         started = time.perf_counter()
         source, references, poses = query.source, query.references, query.poses
         if self.multi_view and not references:
@@ -339,6 +376,10 @@ class DepthEngine:
         per_metre = DEPTH_UNITS[self.metadata.depth_unit]
         world_to_camera[:, :3, 3] *= per_metre
         _require_finite(world_to_camera, "poses", "scaled by unit_scale to the model's unit")
+        relative = None
+        if self.multi_view:
+            relative = ref_from_source(world_to_camera)
+            _require_finite(relative, "poses", "made relative to the source", first_view=1)
         size = (
             check_working_resolution(query.working_resolution)
             if query.working_resolution is not None
@@ -346,23 +387,59 @@ class DepthEngine:
                 source_size, int(np.prod(self.metadata.default_resolution))
             )
         )
-        # before any image is resized: a camera that overflows needs none
-        image_sizes = [source_size] + [_image_size(r) for r in checked]
-        k_resized = [scale_intrinsics(kv, hw, size) for hw, kv in zip(image_sizes, k, strict=True)]
-        _require_finite(
-            np.stack(k_resized), "intrinsics", f"scaled to the {size[0]}x{size[1]} input"
+        request = _CheckedViews(
+            source_image,
+            source_white,
+            checked,
+            k,
+            # before any image is resized: a camera that overflows needs none
+            [source_size] + [_image_size(r) for r in checked],
+            relative,
         )
+        checked_at = time.perf_counter()
+        first_size = first_pass_resolution(size) if query.refine_rotations else size
+        item, intrinsics = self._inputs_at(
+            request, size, first_size == size and query.refine_rotations
+        )
+        item.timings["preprocess"] += checked_at - started
+        item.depth_scale = 1.0 / (per_metre * query.unit_scale)
+        item.warnings = principal_point_warnings(k, request.image_sizes)
+        if self.multi_view:
+            item.warnings += self._reference_warnings(item.feed, relative, item.depth_scale)
+        if first_size == size:
+            return item
+        first, _ = self._inputs_at(request, first_size, True)
+        first.cameras = replace(first.cameras, final=FinalPass(item, intrinsics))
+        first.timings = {name: item.timings[name] + first.timings[name] for name in item.timings}
+        first.depth_scale, first.warnings = item.depth_scale, item.warnings
+        item.timings = {}
+        return first
+
+    def _inputs_at(
+        self, request: _CheckedViews, size: tuple[int, int], refine: bool
+    ) -> tuple[PreparedInput, np.ndarray]:
+        """The network inputs of a checked request at working ``size`` (H, W), and the views'
+        intrinsics there [N+1, 3, 3]; ``refine``: keep what a rotation search needs
+        (``cameras``). Timings: ``preprocess`` (the images) and ``geometry``."""
+        started = time.perf_counter()
+        k_resized = np.stack(
+            [
+                scale_intrinsics(kv, hw, size)
+                for hw, kv in zip(request.image_sizes, request.intrinsics, strict=True)
+            ]
+        )
+        _require_finite(k_resized, "intrinsics", f"scaled to the {size[0]}x{size[1]} input")
         source_view = np.empty((1, 3, *size), dtype=np.float32)
-        write_view(source_image, source_white, source_view[0])
+        write_view(request.source_image, request.source_white, source_view[0])
         digests, reference_inputs = [], []
         keeps = self.reference_cache.keeps
-        views_kept = []  # every reference's view, where a second pass will refine its rotation
-        for reference in checked if self.multi_view else ():
+        views_kept = []  # every reference's view, where a search will refine its rotation
+        for reference in request.references if self.multi_view else ():
             # Without a cache a reference needs no digest, only a name no other one has.
             name = reference_digest(reference, size) if keeps else next(self._unnamed).to_bytes(8)
             digests.append(name)
             held = self.reference_cache.get(name) if keeps else None
-            if held is None or query.refine_rotations:
+            if held is None or refine:
                 view = np.empty((3, *size), dtype=np.float32)
                 write_view(*_decoded(reference), view)
                 views_kept.append(view)
@@ -370,38 +447,31 @@ class DepthEngine:
             reference_inputs.append(held)
         images_done = time.perf_counter()
         feed = {"source": source_view}
-        depth_scale = 1.0 / (per_metre * query.unit_scale)
-        warnings = principal_point_warnings(k, image_sizes)
         if self.multi_view:
-            relative = ref_from_source(world_to_camera)
-            _require_finite(relative, "poses", "made relative to the source", first_view=1)
-            feed |= self._sampling_feed(np.stack(k_resized), relative, size)
-            warnings += self._reference_warnings(feed, relative, depth_scale)
-        cameras = (
-            Cameras(views_kept, np.stack(k_resized), relative) if query.refine_rotations else None
-        )
-        return PreparedInput(
+            feed |= self._sampling_feed(k_resized, request.relative, size)
+        item = PreparedInput(
             feed=feed,
             references=reference_inputs,
             reference_digests=digests,
-            source_size=source_size,
+            source_size=request.source_image.shape[:2],
             working_resolution=size,
-            depth_scale=depth_scale,
+            depth_scale=1.0,
             timings={
                 "preprocess": images_done - started,
                 "geometry": time.perf_counter() - images_done,
             },
-            warnings=warnings,
-            cameras=cameras,
+            cameras=Cameras(views_kept, k_resized, request.relative) if refine else None,
         )
+        return item, k_resized
 
     def second_pass(
         self, item: PreparedInput, outputs: dict[str, np.ndarray]
     ) -> tuple[PreparedInput, bool]:
-        """``item`` with each reference's rotation refined through the depth of its first pass
-        (``outputs``), and whether it must go through :meth:`infer` again: not where no
-        reference was turned, for then the first pass's outputs stand. A second pass uses the
-        first one's reference keys."""
+        """The pass after ``item``, with each reference's rotation refined through ``item``'s
+        depth (``outputs``), and whether it must go through :meth:`infer`: at the working
+        resolution where ``item`` ran at a smaller one (always), else ``item`` again where a
+        reference was turned (where none was, the first pass's outputs stand). A pass at the
+        same size reuses the first one's reference keys."""
         started = time.perf_counter()
         cameras = item.cameras
         if cameras is None:
@@ -413,17 +483,23 @@ class DepthEngine:
             cameras.ref_from_source,
             outputs["depth"],
         )
-        again = bool(np.any(angles > 0))
-        feed = item.feed
-        if again:
+        final = cameras.final
+        target, intrinsics = (item, cameras.intrinsics) if final is None else final
+        feed = target.feed
+        if np.any(angles > 0):
             feed = {"source": feed["source"]} | self._sampling_feed(
-                cameras.intrinsics, poses, item.working_resolution
+                intrinsics, poses, target.working_resolution
             )
+        again = final is not None or bool(np.any(angles > 0))
         timings = dict(item.timings, refine=time.perf_counter() - started)
         if again:
             timings["first_inference"] = timings.pop("inference")
         refined = replace(
-            item, feed=feed, cameras=None, timings=timings, rotation_corrections_deg=angles.tolist()
+            target,
+            feed=feed,
+            cameras=None,
+            timings=timings,
+            rotation_corrections_deg=angles.tolist(),
         )
         return refined, again
 

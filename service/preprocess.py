@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from mvs2d_contract import InputError
-from mvs2d_contract.onnx_io import MAX_SIDE, MIN_SIDE, SIZE_MULTIPLE, side_problem
+from mvs2d_contract.onnx_io import side_problem
 
 PIXEL_RANGES = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}
 """Integer pixel types and the value that stands for 1.0; float images are already in [0, 1]."""
@@ -56,21 +56,6 @@ def write_view(image: np.ndarray, white: float, out: np.ndarray) -> None:
         cv2.resize(values, (width, height), dst=out[channel], interpolation=interpolation)
     if len(planes) == 1:
         out[1:] = out[0]
-
-
-def default_working_resolution(source_size: tuple[int, int], pixel_budget: int) -> tuple[int, int]:
-    """(H, W), multiples of 32, with about ``pixel_budget`` pixels and the source's aspect.
-
-    >>> default_working_resolution((480, 640), 192 * 256)
-    (192, 256)
-    >>> default_working_resolution((500, 741), 192 * 256)
-    (192, 288)
-    """
-    height, width = source_size
-    aspect = height / width
-    h = max(MIN_SIDE, int(round(np.sqrt(pixel_budget * aspect) / SIZE_MULTIPLE)) * SIZE_MULTIPLE)
-    w = max(MIN_SIDE, int(round(h / aspect / SIZE_MULTIPLE)) * SIZE_MULTIPLE)
-    return min(h, MAX_SIDE), min(w, MAX_SIDE)
 
 
 def check_working_resolution(size: tuple[int, int] | list[int]) -> tuple[int, int]:

@@ -1,7 +1,8 @@
 """Each reference's rotation refined through the source's depth (``refine_rotations``): the search
 recovers a known rotation error with exact depth and leaves right poses alone, and the engine's
 second pass gives better depth from poses off by a degree, says by how much it turned each
-reference, is skipped where no reference turns, and refuses a model without references."""
+reference, is skipped where no reference turns, runs its first pass and search at about 288x384
+for working resolutions of twice as many pixels, and refuses a model without references."""
 
 from collections.abc import Callable
 
@@ -15,12 +16,13 @@ from mvs2d_contract.rotation_refinement import (
     MAX_CORRECTION_DEG,
     MIN_COST_DROP,
     SMALL_TURN_MIN_DROP,
+    first_pass_resolution,
     refine_rotation,
     refined_poses,
     rotation_matrix,
     turned,
 )
-from service.engine import DepthEngine, DepthQuery, EngineOptions
+from service.engine import DepthEngine, DepthMaps, DepthQuery, EngineOptions
 from service.settings import BUNDLED_MODEL
 
 from fixtures import example_views
@@ -112,6 +114,15 @@ def test_a_turn_keeps_the_camera_centre() -> None:
     np.testing.assert_allclose(centre(moved), centre(pose), atol=1e-12)
 
 
+def room_query(views: dict, world_to_camera: np.ndarray, **options: object) -> DepthQuery:
+    """A query for the sample room's first view (``example_views``) with the others as
+    references, at ``world_to_camera`` poses."""
+    images = views["images"]
+    return DepthQuery(
+        images[0], list(images[1:]), views["K"], world_to_camera, "world_to_camera", **options
+    )
+
+
 @pytest.fixture(scope="module")
 def bundled() -> DepthEngine:
     return DepthEngine(BUNDLED_MODEL, EngineOptions(intra_op_threads=2, provider="cpu"))
@@ -130,15 +141,7 @@ def test_the_second_pass_mends_poses_off_by_a_degree(bundled: DepthEngine) -> No
     for seed in range(6):
         noisy = perturb_references(world_to_camera, 1.0, 0.02, np.random.default_rng(seed))
         for refine, scores in ((False, plain), (True, refined)):
-            query = DepthQuery(
-                f["images"][0],
-                list(f["images"][1:]),
-                f["K"],
-                noisy,
-                "world_to_camera",
-                refine_rotations=refine,
-            )
-            maps = bundled.estimate(query)
+            maps = bundled.estimate(room_query(f, noisy, refine_rotations=refine))
             scores.append(np.mean(np.abs(maps.depth[valid] - gt[valid]) / gt[valid]))
             corrections = maps.rotation_corrections_deg
             assert (corrections is None) == (not refine)
@@ -153,24 +156,53 @@ def test_right_poses_run_once_and_keep_their_depth(bundled: DepthEngine) -> None
     source), so the second pass is skipped: the depth is the plain request's, bit for bit, and
     ``inference`` is one pass's."""
     f = example_views((0, 1, 2))
-    args = (f["images"][0], list(f["images"][1:]), f["K"], invert_rigid(f["poses"]))
-    plain = bundled.estimate(DepthQuery(*args, "world_to_camera"))
-    refined = bundled.estimate(DepthQuery(*args, "world_to_camera", refine_rotations=True))
+    poses = invert_rigid(f["poses"])
+    plain = bundled.estimate(room_query(f, poses))
+    refined = bundled.estimate(room_query(f, poses, refine_rotations=True))
     assert refined.rotation_corrections_deg == [0.0, 0.0]
     np.testing.assert_array_equal(refined.depth, plain.depth)
     assert refined.timings["refine"] > 0 and "first_inference" not in refined.timings
 
 
+def test_the_first_pass_is_coarser_only_far_above_288x384() -> None:
+    """Working resolutions of at least twice 288x384's pixels get a first pass of about 288x384
+    at their own aspect; smaller ones (384x512 holds 1.8 times as many) keep their own."""
+    assert first_pass_resolution((480, 640)) == (288, 384)
+    assert first_pass_resolution((640, 480)) == (384, 288)
+    assert first_pass_resolution((512, 896)) == (256, 448)
+    for size in ((384, 512), (288, 384), (192, 256), (352, 608)):
+        assert first_pass_resolution(size) == size
+
+
+def test_a_fine_working_resolution_searches_at_the_coarse_one(bundled: DepthEngine) -> None:
+    """At 480x640 with poses off by a degree, the references are turned exactly as a 288x384
+    request turns them (the same first pass and search), and the answer is at 480x640 and
+    differs from the plain one; with true poses nothing turns and the depth is the plain
+    request's, bit for bit, though the final pass ran after the coarse one."""
+    f = example_views((0, 1, 2))
+    world_to_camera = invert_rigid(f["poses"])
+    noisy = perturb_references(world_to_camera, 1.0, 0.02, np.random.default_rng(0))
+
+    def estimate(poses: np.ndarray, size: tuple[int, int], refine: bool) -> DepthMaps:
+        query = room_query(f, poses, working_resolution=size, refine_rotations=refine)
+        return bundled.estimate(query)
+
+    coarse = estimate(noisy, (288, 384), True)
+    fine = estimate(noisy, (480, 640), True)
+    assert max(coarse.rotation_corrections_deg) > 0.5
+    assert fine.rotation_corrections_deg == coarse.rotation_corrections_deg
+    assert fine.working_resolution == (480, 640)
+    plain = estimate(noisy, (480, 640), False)
+    assert np.abs(fine.depth - plain.depth).max() > 0.01
+    right = estimate(world_to_camera, (480, 640), True)
+    assert right.rotation_corrections_deg == [0.0, 0.0]
+    np.testing.assert_array_equal(right.depth, estimate(world_to_camera, (480, 640), False).depth)
+    assert right.timings["refine"] > 0 and "first_inference" not in right.timings
+
+
 def test_a_model_without_references_refuses_to_refine(exported_models) -> None:
     engine = DepthEngine(exported_models("mono"), EngineOptions(intra_op_threads=2))
     f = example_views((0,))
-    query = DepthQuery(
-        f["images"][0],
-        [],
-        f["K"],
-        invert_rigid(f["poses"]),
-        "world_to_camera",
-        refine_rotations=True,
-    )
+    query = room_query(f, invert_rigid(f["poses"]), refine_rotations=True)
     with pytest.raises(InputError, match="refine_rotations: this model takes no references"):
         engine.estimate(query)
