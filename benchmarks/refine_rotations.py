@@ -8,10 +8,10 @@ perturbed by 1 degree / 2 cm (as ``mvs2d-eval --pose-noise 1,0.02``), side by si
 Prints the CPU first, then per working resolution and case the median seconds end to end, the
 search (``refine``) and the inference, over the repeats and seeds (after one untimed round),
 and each case's ratio to the plain request, and how many requests turned a reference. Where the
-poses are right the search usually turns nothing and the second pass is skipped; from twice
-288x384's pixels up (480x640) the first pass and the search run at about 288x384 and the pass at
-the working resolution always follows. Not part of CI (this machine is noisy:
-compare numbers within one run only).
+poses are right the search usually turns nothing and the second pass is skipped; from twice the
+model's default working resolution's pixels up (480x640 for the bundled 288x384) the first pass
+and the search run at the default's size and the pass at the working resolution always follows.
+Not part of CI (this machine is noisy: compare numbers within one run only).
 """
 
 import argparse

@@ -164,16 +164,16 @@ def onnx_predictor(
     return predict, metadata
 
 
-def rotation_refining(predict: Predictor) -> Predictor:
+def rotation_refining(predict: Predictor, default_pixels: int) -> Predictor:
     """``predict`` run twice, each reference's rotation refined in between through the first
     pass's depth, as the service does with ``refine_rotations``: once where none is turned, and
-    the first pass and the search at :func:`first_pass_resolution` of the working size (the
-    views area-downsampled, the intrinsics scaled), the second pass then always at the working
-    size."""
+    the first pass and the search at :func:`first_pass_resolution` of the working size for a
+    model whose default working resolution has ``default_pixels`` (the views area-downsampled,
+    the intrinsics scaled), the second pass then always at the working size."""
 
     def refined(source, references, intrinsics, ref_from_source) -> torch.Tensor:
         size = tuple(source.shape[-2:])
-        first_size = first_pass_resolution(size)
+        first_size = first_pass_resolution(size, default_pixels)
         if first_size == size:
             views = source, references, intrinsics
         else:
@@ -257,6 +257,10 @@ class Method:
     """Default working size (H, W): the training resolution."""
     depth_range: tuple[float, float]
     num_hypotheses: int
+    default_pixels: int
+    """Pixels of the working resolution the model serves at by default: an ONNX file's recorded
+    default, else the training resolution (what refined rotations' first pass runs at,
+    ``first_pass_resolution``)."""
 
     @classmethod
     def of_model(cls, name: str, model: MVS2D) -> "Method":
@@ -267,6 +271,7 @@ class Method:
             c.training_resolution,
             (c.min_depth, c.max_depth),
             c.num_hypotheses,
+            math.prod(c.training_resolution),
         )
 
     @classmethod
@@ -278,6 +283,7 @@ class Method:
             m.training_resolution,
             (m.min_depth, m.max_depth),
             m.num_hypotheses,
+            math.prod(m.default_resolution),
         )
 
 
@@ -515,7 +521,11 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--onnx {name}={path}@{execution}: {err}")
     if args.refine_rotations:
         methods += [
-            replace(m, name=f"{m.name}, rotations refined", predict=rotation_refining(m.predict))
+            replace(
+                m,
+                name=f"{m.name}, rotations refined",
+                predict=rotation_refining(m.predict, m.default_pixels),
+            )
             for m in methods
         ]
     if args.plane_sweep:
@@ -529,6 +539,7 @@ def main(argv: list[str] | None = None) -> int:
                 (192, 256),
                 (low, high),
                 count,
+                192 * 256,
             )
         )
     if not methods:

@@ -18,10 +18,10 @@ turns lie. Where no reference is turned, the second pass is not needed.
 The search is a pattern search: steps of :data:`STEPS_DEG` along each axis of a rotation vector,
 within :data:`MAX_CORRECTION_DEG` of the given rotation.
 
-A working resolution far above :data:`FIRST_PASS_PIXELS` has its first pass and its search made
-there instead (:func:`first_pass_resolution`), and the pass at the working resolution follows
-with the refined rotations, turned or not: a degree moves the epipolar lines by more feature
-cells the finer the resolution, and the coarser first depth is less bent by it.
+A working resolution far above the model's default has its first pass and its search made at
+the default's pixel count instead (:func:`first_pass_resolution`), and the pass at the working
+resolution follows with the refined rotations, turned or not: a degree moves the epipolar lines
+by more feature cells the finer the resolution, and the coarser first depth is less bent by it.
 """
 
 from collections.abc import Callable
@@ -64,32 +64,31 @@ PIXEL_STRIDE = 2
 3.5-4.0x faster search from 288x384 up, and on validation scenes the refined depth within 0.001
 AbsRel of the cost over every pixel (48 scenes at 288x384 to 480x640 and 24 at 192x256 with the
 greys blurred as they were then; 24 at 288x384 and 384x512 unblurred)."""
-FIRST_PASS_PIXELS = 288 * 384
-"""Pixels of the first pass and the search for working resolutions of at least
-:data:`FIRST_PASS_MIN_SCALE` times as many (:func:`first_pass_resolution`): the bundled v2.2's
-default working resolution. Chosen on 32 validation scenes per working resolution (seeds
-``VALIDATION_SEED_BASE + 5000`` on, 17 rooms and 15 clutter, openvino/fp32, v2.2): at 480x640
-(2.8x the pixels) the refined AbsRel with poses off by 1 degree / 2 cm went from 0.1729 to 0.1659
-(rooms 0.1734 -> 0.1673, clutter 0.1722 -> 0.1643), with right poses 0.1029 -> 0.1026; at
-384x512 (1.8x) 0.1656 -> 0.1646, the rooms better (0.1664 -> 0.1608) and the clutter worse (0.1647
--> 0.1688). A first pass at 192x256 had gained more on validation and lost on the test split."""
 FIRST_PASS_MIN_SCALE = 2.0
-"""How many times :data:`FIRST_PASS_PIXELS` a working resolution must hold for its first pass to
-run at that size (between 384x512's 1.8 and 480x640's 2.8, above)."""
+"""How many times the pixels of the model's default working resolution a working resolution must
+hold for its first pass and search to run at the default's pixel count
+(:func:`first_pass_resolution`). Chosen for the bundled v2.2 (default 288x384) on 32 validation
+scenes per working resolution (seeds ``VALIDATION_SEED_BASE + 5000`` on, 17 rooms and 15 clutter,
+openvino/fp32): at 480x640 (2.8x the pixels) the refined AbsRel with poses off by 1 degree / 2 cm
+went from 0.1729 to 0.1659 (rooms 0.1734 -> 0.1673, clutter 0.1722 -> 0.1643), with right poses
+0.1029 -> 0.1026; at 384x512 (1.8x) 0.1656 -> 0.1646, the rooms better (0.1664 -> 0.1608) and the
+clutter worse (0.1647 -> 0.1688). (A first pass at 192x256, under the default, had gained more on
+validation and lost on the test split.)"""
 GREY_WEIGHTS = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 
-def first_pass_resolution(size: tuple[int, int]) -> tuple[int, int]:
+def first_pass_resolution(size: tuple[int, int], default_pixels: int) -> tuple[int, int]:
     """(H, W) the first pass and the search run at, for refined rotations at working ``size``
-    (H, W): ``size`` itself, or where it holds at least :data:`FIRST_PASS_MIN_SCALE` times
-    :data:`FIRST_PASS_PIXELS`, that many pixels at its aspect.
+    (H, W) with a model whose default working resolution has ``default_pixels``: ``size``
+    itself, or where it holds at least :data:`FIRST_PASS_MIN_SCALE` times as many, about
+    ``default_pixels`` at its aspect.
 
-    >>> first_pass_resolution((480, 640)), first_pass_resolution((384, 512))
+    >>> first_pass_resolution((480, 640), 288 * 384), first_pass_resolution((384, 512), 288 * 384)
     ((288, 384), (384, 512))
     """
-    if size[0] * size[1] < FIRST_PASS_MIN_SCALE * FIRST_PASS_PIXELS:
+    if size[0] * size[1] < FIRST_PASS_MIN_SCALE * default_pixels:
         return size
-    return default_working_resolution(size, FIRST_PASS_PIXELS)
+    return default_working_resolution(size, default_pixels)
 
 
 def grey_view(view: np.ndarray) -> np.ndarray:

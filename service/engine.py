@@ -13,9 +13,9 @@ attention; one sent encoded (the HTTP layer's JPEG/PNG bytes) is not even decode
 A query may ask for its references' rotations to be refined (``refine_rotations``): the first
 pass's depth feeds ``mvs2d_contract.rotation_refinement``, and :meth:`DepthEngine.second_pass`
 prepares the head again with the refined poses (the references' keys do not depend on them). At
-working resolutions of twice 288x384's pixels and more, the first pass and the search run at
-about 288x384 and the second pass at the working resolution
-(``rotation_refinement.first_pass_resolution``).
+working resolutions of twice the model's default's pixels and more (480x640 for the bundled
+model's 288x384), the first pass and the search run at the default's pixel count and the second
+pass at the working resolution (``rotation_refinement.first_pass_resolution``).
 """
 
 import hashlib
@@ -380,12 +380,11 @@ class DepthEngine:
         if self.multi_view:
             relative = ref_from_source(world_to_camera)
             _require_finite(relative, "poses", "made relative to the source", first_view=1)
+        default_pixels = int(np.prod(self.metadata.default_resolution))
         size = (
             check_working_resolution(query.working_resolution)
             if query.working_resolution is not None
-            else default_working_resolution(
-                source_size, int(np.prod(self.metadata.default_resolution))
-            )
+            else default_working_resolution(source_size, default_pixels)
         )
         request = _CheckedViews(
             source_image,
@@ -397,7 +396,7 @@ class DepthEngine:
             relative,
         )
         checked_at = time.perf_counter()
-        first_size = first_pass_resolution(size) if query.refine_rotations else size
+        first_size = first_pass_resolution(size, default_pixels) if query.refine_rotations else size
         item, intrinsics = self._inputs_at(
             request, size, first_size == size and query.refine_rotations
         )

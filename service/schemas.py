@@ -48,12 +48,12 @@ class DepthOptions(BaseModel):
         description="Refine each reference's rotation by aligning it with the source through "
         "the first pass's depth, then run again (translations kept; a correction only where it "
         "removes 4% of the photometric difference, 10% for a turn under half a degree, and no "
-        "second pass where none does; from twice 288x384's pixels up the first pass and the "
-        "search run at about 288x384). For poses off by about a degree (SLAM, phone AR): on the "
-        "synthetic test split at 288x384 it takes AbsRel under 1 degree / 2 cm of error from "
-        "0.183 to 0.152, and that of correct poses from 0.124 to 0.128; at 192x256 it does not "
-        "pay. The answer "
-        "gives each correction's angle.",
+        "second pass where none does; from twice the default working resolution's pixels up "
+        "the first pass and the search run at the default's size). For poses off by about a "
+        "degree (SLAM, phone AR): with the bundled model on the synthetic test split at "
+        "288x384 it takes AbsRel under 1 degree / 2 cm of error from 0.157 to 0.141, and that "
+        "of correct poses from 0.112 to 0.115; at 192x256 it does not pay. The answer gives "
+        "each correction's angle.",
     )
     format: OutputFormat | None = Field(
         None, description="Answer format (also as ?format= or via Accept): npz, json or png."

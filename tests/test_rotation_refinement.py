@@ -164,19 +164,24 @@ def test_right_poses_run_once_and_keep_their_depth(bundled: DepthEngine) -> None
     assert refined.timings["refine"] > 0 and "first_inference" not in refined.timings
 
 
-def test_the_first_pass_is_coarser_only_far_above_288x384() -> None:
-    """Working resolutions of at least twice 288x384's pixels get a first pass of about 288x384
-    at their own aspect; smaller ones (384x512 holds 1.8 times as many) keep their own."""
-    assert first_pass_resolution((480, 640)) == (288, 384)
-    assert first_pass_resolution((640, 480)) == (384, 288)
-    assert first_pass_resolution((512, 896)) == (256, 448)
+def test_the_first_pass_is_coarser_only_far_above_the_default() -> None:
+    """Working resolutions of at least twice the default's pixels get a first pass of about the
+    default's pixels at their own aspect; smaller ones (384x512 holds 1.8 times 288x384's) keep
+    their own."""
+    default = 288 * 384
+    assert first_pass_resolution((480, 640), default) == (288, 384)
+    assert first_pass_resolution((640, 480), default) == (384, 288)
+    assert first_pass_resolution((512, 896), default) == (256, 448)
     for size in ((384, 512), (288, 384), (192, 256), (352, 608)):
-        assert first_pass_resolution(size) == size
+        assert first_pass_resolution(size, default) == size
+    assert first_pass_resolution((384, 512), 192 * 256) == (192, 256)
+    assert first_pass_resolution((480, 640), 480 * 640) == (480, 640)
 
 
-def test_a_fine_working_resolution_searches_at_the_coarse_one(bundled: DepthEngine) -> None:
-    """At 480x640 with poses off by a degree, the references are turned exactly as a 288x384
-    request turns them (the same first pass and search), and the answer is at 480x640 and
+def test_a_fine_working_resolution_searches_at_the_default(bundled: DepthEngine) -> None:
+    """At 480x640 with poses off by a degree, the references are turned exactly as a request at
+    the bundled model's default, 288x384, turns them (the same first pass and search), and the
+    answer is at 480x640 and
     differs from the plain one; with true poses nothing turns and the depth is the plain
     request's, bit for bit, though the final pass ran after the coarse one."""
     f = example_views((0, 1, 2))
@@ -187,6 +192,7 @@ def test_a_fine_working_resolution_searches_at_the_coarse_one(bundled: DepthEngi
         query = room_query(f, poses, working_resolution=size, refine_rotations=refine)
         return bundled.estimate(query)
 
+    assert bundled.metadata.default_resolution == (288, 384)
     coarse = estimate(noisy, (288, 384), True)
     fine = estimate(noisy, (480, 640), True)
     assert max(coarse.rotation_corrections_deg) > 0.5

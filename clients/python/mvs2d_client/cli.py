@@ -144,7 +144,7 @@ def request_options() -> argparse.ArgumentParser:
         action="store_true",
         help="for poses off by about a degree (SLAM, phone AR): each reference's rotation is "
         "refined through a first pass's depth and the network runs again where one turned "
-        "(from twice 288x384's pixels up the first pass is at about 288x384)",
+        "(from twice the model's default resolution's pixels up, the first pass is at the default)",
     )
     return options
 
