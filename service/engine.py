@@ -397,29 +397,30 @@ class DepthEngine:
         )
         checked_at = time.perf_counter()
         first_size = first_pass_resolution(size, default_pixels) if query.refine_rotations else size
+        depth_scale = 1.0 / (per_metre * query.unit_scale)
         item, intrinsics = self._inputs_at(
-            request, size, first_size == size and query.refine_rotations
+            request, size, depth_scale, first_size == size and query.refine_rotations
         )
         item.timings["preprocess"] += checked_at - started
-        item.depth_scale = 1.0 / (per_metre * query.unit_scale)
         item.warnings = principal_point_warnings(k, request.image_sizes)
         if self.multi_view:
             item.warnings += self._reference_warnings(item.feed, relative, item.depth_scale)
         if first_size == size:
             return item
-        first, _ = self._inputs_at(request, first_size, True)
+        first, _ = self._inputs_at(request, first_size, depth_scale, True)
         first.cameras = replace(first.cameras, final=FinalPass(item, intrinsics))
         first.timings = {name: item.timings[name] + first.timings[name] for name in item.timings}
-        first.depth_scale, first.warnings = item.depth_scale, item.warnings
         item.timings = {}
         return first
 
     def _inputs_at(
-        self, request: _CheckedViews, size: tuple[int, int], refine: bool
+        self, request: _CheckedViews, size: tuple[int, int], depth_scale: float, refine: bool
     ) -> tuple[PreparedInput, np.ndarray]:
         """The network inputs of a checked request at working ``size`` (H, W), and the views'
-        intrinsics there [N+1, 3, 3]; ``refine``: keep what a rotation search needs
-        (``cameras``). Timings: ``preprocess`` (the images) and ``geometry``."""
+        intrinsics there [N+1, 3, 3]; ``depth_scale``: caller units per model depth unit;
+        ``refine``: keep what a rotation search needs (``cameras``). Timings: ``preprocess``
+        (the images) and ``geometry``; no warnings (:meth:`prepare` adds those of the working
+        resolution)."""
         started = time.perf_counter()
         k_resized = np.stack(
             [
@@ -454,7 +455,7 @@ class DepthEngine:
             reference_digests=digests,
             source_size=request.source_image.shape[:2],
             working_resolution=size,
-            depth_scale=1.0,
+            depth_scale=depth_scale,
             timings={
                 "preprocess": images_done - started,
                 "geometry": time.perf_counter() - images_done,
@@ -484,12 +485,13 @@ class DepthEngine:
         )
         final = cameras.final
         target, intrinsics = (item, cameras.intrinsics) if final is None else final
+        turned = bool(np.any(angles > 0))
         feed = target.feed
-        if np.any(angles > 0):
+        if turned:
             feed = {"source": feed["source"]} | self._sampling_feed(
                 intrinsics, poses, target.working_resolution
             )
-        again = final is not None or bool(np.any(angles > 0))
+        again = final is not None or turned
         timings = dict(item.timings, refine=time.perf_counter() - started)
         if again:
             timings["first_inference"] = timings.pop("inference")
