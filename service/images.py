@@ -30,6 +30,19 @@ class ImageTooLarge(InputError):
     """More pixels than allowed (HTTP 413)."""
 
 
+MIN_IMAGE_SIDE = 32
+"""The least side (pixels) of an image the service takes: a smaller one holds less than one cell
+of the network's coarsest features (stride 32), and its depth would be made up by the upsampling
+to the working resolution."""
+
+
+def small_image_problem(height: int, width: int) -> str | None:
+    """Why an image of ``height`` x ``width`` pixels is too small to take, or None."""
+    if min(height, width) < MIN_IMAGE_SIDE:
+        return f"{width}x{height} image: each side must be at least {MIN_IMAGE_SIDE} pixels"
+    return None
+
+
 def image_size(data: bytes, field: str, view: int | None) -> tuple[str, int, int]:
     """(format, height, width) from the header alone."""
     if data.startswith(PNG_SIGNATURE):
@@ -133,7 +146,8 @@ class EncodedImage:
 def read_header(data: bytes, field: str, view: int | None, max_pixels: int) -> EncodedImage:
     """Check what the header alone can tell (format, size, truncation) without decompressing.
 
-    Raises MalformedImage, UnsupportedImage or ImageTooLarge naming ``field`` (and ``view``).
+    Raises MalformedImage, UnsupportedImage, ImageTooLarge or (a side under
+    :data:`MIN_IMAGE_SIDE`) InputError naming ``field`` (and ``view``).
     """
     if not data:
         raise MalformedImage(field, "empty image", view)
@@ -148,6 +162,9 @@ def read_header(data: bytes, field: str, view: int | None, max_pixels: int) -> E
         raise MalformedImage(field, "truncated JPEG (no end-of-image marker)", view)
     if kind == "png" and b"IEND" not in data[-12:]:
         raise MalformedImage(field, "truncated PNG (no IEND chunk)", view)
+    small = small_image_problem(height, width)
+    if small:
+        raise InputError(field, small, view)
     orientation = jpeg_orientation(data, field, view) if kind == "jpeg" else 1
     return EncodedImage(data, field, view, kind, height, width, orientation)
 

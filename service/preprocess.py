@@ -10,14 +10,16 @@ import numpy as np
 
 from mvs2d_contract import InputError
 from mvs2d_contract.onnx_io import side_problem
+from service.images import small_image_problem
 
 PIXEL_RANGES = {np.dtype(np.uint8): 255.0, np.dtype(np.uint16): 65535.0}
 """Integer pixel types and the value that stands for 1.0; float images are already in [0, 1]."""
 
 
 def checked_image(image: np.ndarray, field: str, view: int | None) -> tuple[np.ndarray, float]:
-    """One caller's image, validated: the [h, w, 3] RGB or [h, w] grey array as given, and the
-    value that stands for 1.0 in it (255 for uint8, 65535 for uint16, 1 for float in [0, 1])."""
+    """One caller's image, validated: the [h, w, 3] RGB or [h, w] grey array as given (each side
+    at least ``service.images.MIN_IMAGE_SIDE``), and the value that stands for 1.0 in it (255 for
+    uint8, 65535 for uint16, 1 for float in [0, 1])."""
     array = np.asarray(image)
     if array.ndim not in (2, 3) or (array.ndim == 3 and array.shape[2] != 3):
         raise InputError(
@@ -25,8 +27,9 @@ def checked_image(image: np.ndarray, field: str, view: int | None) -> tuple[np.n
             f"expected an [h, w, 3] RGB or [h, w] grey image, got shape {list(array.shape)}",
             view,
         )
-    if array.shape[0] < 1 or array.shape[1] < 1:
-        raise InputError(field, "image is empty", view)
+    small = small_image_problem(*array.shape[:2])
+    if small:
+        raise InputError(field, small, view)
     if array.dtype in PIXEL_RANGES:
         return array, PIXEL_RANGES[array.dtype]
     if array.dtype in (np.float32, np.float64):

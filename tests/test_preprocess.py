@@ -56,10 +56,12 @@ def test_a_grey_image_fills_three_channels() -> None:
 @pytest.mark.parametrize(
     ("image", "message"),
     [
-        (np.zeros((4, 4, 4), np.uint8), r"expected an \[h, w, 3\] RGB or \[h, w\] grey image"),
-        (np.zeros((0, 4, 3), np.uint8), "image is empty"),
-        (np.full((4, 4, 3), 1.5), r"float images must hold finite values in \[0, 1\]"),
-        (np.zeros((4, 4, 3), np.int32), "unsupported pixel type int32"),
+        (np.zeros((32, 32, 4), np.uint8), r"expected an \[h, w, 3\] RGB or \[h, w\] grey image"),
+        (np.zeros((0, 40, 3), np.uint8), "40x0 image: each side must be at least 32 pixels"),
+        (np.zeros((31, 640), np.uint8), "640x31 image: each side must be at least 32 pixels"),
+        (np.zeros((1, 1, 3), np.uint16), "1x1 image: each side must be at least 32 pixels"),
+        (np.full((32, 32, 3), 1.5), r"float images must hold finite values in \[0, 1\]"),
+        (np.zeros((32, 32, 3), np.int32), "unsupported pixel type int32"),
     ],
 )
 def test_bad_images_are_refused(image: np.ndarray, message: str) -> None:

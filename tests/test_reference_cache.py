@@ -210,18 +210,18 @@ def test_the_header_says_whether_decoding_may_find_alpha() -> None:
         return out.getvalue()
 
     cases = {
-        "RGB": (png(Image.new("RGB", (8, 4), (1, 2, 3))), False),
-        "grey": (png(Image.new("L", (8, 4), 7)), False),
-        "palette": (png(Image.new("P", (8, 4), 1)), False),
-        "JPEG": (cv2.imencode(".jpg", np.zeros((4, 8, 3), np.uint8))[1].tobytes(), False),
-        "RGBA": (png(Image.new("RGBA", (8, 4), (1, 2, 3, 4))), True),
-        "grey+alpha": (png(Image.new("LA", (8, 4), (1, 2))), True),
-        "palette+tRNS": (png(Image.new("P", (8, 4), 1), transparency=1), True),
-        "RGB+tRNS": (png(Image.new("RGB", (8, 4), (1, 2, 3)), transparency=(1, 2, 3)), True),
-        "grey+tRNS": (png(Image.new("L", (8, 4), 7), transparency=7), True),
+        "RGB": (png(Image.new("RGB", (64, 32), (1, 2, 3))), False),
+        "grey": (png(Image.new("L", (64, 32), 7)), False),
+        "palette": (png(Image.new("P", (64, 32), 1)), False),
+        "JPEG": (cv2.imencode(".jpg", np.zeros((32, 64, 3), np.uint8))[1].tobytes(), False),
+        "RGBA": (png(Image.new("RGBA", (64, 32), (1, 2, 3, 4))), True),
+        "grey+alpha": (png(Image.new("LA", (64, 32), (1, 2))), True),
+        "palette+tRNS": (png(Image.new("P", (64, 32), 1), transparency=1), True),
+        "RGB+tRNS": (png(Image.new("RGB", (64, 32), (1, 2, 3)), transparency=(1, 2, 3)), True),
+        "grey+tRNS": (png(Image.new("L", (64, 32), 7), transparency=7), True),
     }
     for name, (data, expected) in cases.items():
-        header = images.read_header(data, "references", 0, 100)
+        header = images.read_header(data, "references", 0, 64 * 32)
         _, warnings = images.decode(header)
         assert header.may_have_alpha == expected, name
         assert header.may_have_alpha or not warnings, name
