@@ -31,7 +31,11 @@ from model_export.official import load_official_checkpoint
 from model_export.plane_sweep import plane_sweep_depth
 from mvs2d_contract import POSE_CONVENTIONS, ContractError, scale_intrinsics, to_world_to_camera
 from mvs2d_contract.onnx_io import ModelMetadata, graph_feed, load_model, parse_sizes
-from mvs2d_contract.rotation_refinement import first_pass_resolution, refined_poses
+from mvs2d_contract.rotation_refinement import (
+    first_pass_resolution,
+    refined_depth_scale,
+    refined_poses,
+)
 from mvs2d_contract.runtime import (
     ExecutionPath,
     PathUnavailable,
@@ -169,7 +173,8 @@ def rotation_refining(predict: Predictor, default_pixels: int) -> Predictor:
     pass's depth, as the service does with ``refine_rotations``: once where none is turned, and
     the first pass and the search at :func:`first_pass_resolution` of the working size for a
     model whose default working resolution has ``default_pixels`` (the views area-downsampled,
-    the intrinsics scaled), the second pass then always at the working size."""
+    the intrinsics scaled), the second pass then always at the working size, its depth times
+    ``refined_depth_scale`` where a reference turned."""
 
     def refined(source, references, intrinsics, ref_from_source) -> torch.Tensor:
         size = tuple(source.shape[-2:])
@@ -191,9 +196,20 @@ def rotation_refining(predict: Predictor, default_pixels: int) -> Predictor:
             ref_from_source[0].double().numpy(),
             first[0, 0].float().numpy(),
         )
-        if first_size == size and not np.any(angles > 0):
+        turned = bool(np.any(angles > 0))
+        if first_size == size and not turned:
             return first
-        return predict(source, references, intrinsics, torch.from_numpy(poses).float()[None])
+        final = predict(source, references, intrinsics, torch.from_numpy(poses).float()[None])
+        if not turned:
+            return final
+        scale = refined_depth_scale(
+            source[0].numpy(),
+            list(references[0].numpy()),
+            intrinsics[0].double().numpy(),
+            poses,
+            final[0, 0].float().numpy(),
+        )
+        return final * scale
 
     return refined
 

@@ -22,6 +22,15 @@ A working resolution far above the model's default has its first pass and its se
 the default's pixel count instead (:func:`first_pass_resolution`), and the pass at the working
 resolution follows with the refined rotations, turned or not: a degree moves the epipolar lines
 by more feature cells the finer the resolution, and the coarser first depth is less bent by it.
+
+Where a reference was turned, the depth of the pass through the refined poses is multiplied by
+the factor under which it best explains the images (:func:`refined_depth_scale`): the references'
+rotations are searched again through the depth times each factor of :data:`DEPTH_SCALES`, and
+the factor whose lowest costs sum least is taken. A degree of rotation error, and the 2 cm of
+centre error that goes with it in the noise the refinement was made for, leave the network's
+depth too near or too far as a whole, more than the rotations' search takes away; the factor
+takes part of that. It is not tried where no reference turned: with poses that need no turn, it
+costs more accuracy than it brings.
 """
 
 from collections.abc import Callable
@@ -74,6 +83,17 @@ went from 0.1729 to 0.1659 (rooms 0.1734 -> 0.1673, clutter 0.1722 -> 0.1643), w
 0.1029 -> 0.1026; at 384x512 (1.8x) 0.1656 -> 0.1646, the rooms better (0.1664 -> 0.1608) and the
 clutter worse (0.1647 -> 0.1688). (A first pass at 192x256, under the default, had gained more on
 validation and lost on the test split.)"""
+DEPTH_SCALE_STEP = 1.5**0.1
+"""The ratio of neighbouring factors of :data:`DEPTH_SCALES` (4.1%)."""
+DEPTH_SCALES = DEPTH_SCALE_STEP ** np.arange(-3, 4)
+"""The factors (0.89 to 1.13) :func:`refined_depth_scale` tries on the depth of a pass whose
+references were turned. Chosen on five validation sets of 32 scenes (seeds
+``VALIDATION_SEED_BASE + 5000`` on at 192x256, 288x384, 384x512 and 480x640, ``+ 6000`` on at
+384x512; the bundled v2.2 on openvino/fp32): the factors within 1.15, 1.25 or 1.5 of 1 (7, 11 or
+21 of these steps) gave refined AbsRel summed over the five sets, poses off by 1 degree / 2 cm
+and right, of 1.330, 1.338 and 1.336 (1.403 without a factor); the narrowest is also the
+cheapest. Tried on every pass instead, not only where a reference turned: worse with right
+poses on every set (by 0.001-0.007)."""
 GREY_WEIGHTS = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 
 
@@ -165,11 +185,11 @@ class PhotometricCost:
         return float(cv2.mean(difference, mask=inside.reshape(self.grid).view(np.uint8))[0])
 
 
-def refine_rotation(cost: Callable[[np.ndarray], float], ref_from_source: np.ndarray) -> np.ndarray:
-    """The rotation vector (radians) that :func:`turned` applies to ``ref_from_source`` [4, 4] for
-    the lowest ``cost`` of a pose (a :class:`PhotometricCost`) the pattern search finds; zero
-    where that is not at least :data:`MIN_COST_DROP` of the given pose's cost lower
-    (:data:`SMALL_TURN_MIN_DROP` for a turn under :data:`SMALL_TURN_DEG`).
+def _pattern_search(
+    cost: Callable[[np.ndarray], float], ref_from_source: np.ndarray
+) -> tuple[np.ndarray, float, float]:
+    """The rotation vector (radians) that :func:`turned` applies to ``ref_from_source`` [4, 4]
+    for the lowest ``cost`` of a pose the pattern search finds, that cost, and the given pose's.
 
     Every step is a whole number of the finest one, so a candidate is a point of that lattice
     and each is costed once (a search comes back to the point it left at every move)."""
@@ -198,11 +218,18 @@ def refine_rotation(cost: Callable[[np.ndarray], float], ref_from_source: np.nda
                         continue
                     if cost_at(candidate) < costs[point]:
                         point, improved = candidate, True
-    vector = np.array(point) * unit
+    return np.array(point) * unit, costs[point], costs[origin]
+
+
+def refine_rotation(cost: Callable[[np.ndarray], float], ref_from_source: np.ndarray) -> np.ndarray:
+    """The rotation vector (radians) that :func:`turned` applies to ``ref_from_source`` [4, 4] for
+    the lowest ``cost`` of a pose (a :class:`PhotometricCost`) the pattern search finds; zero
+    where that is not at least :data:`MIN_COST_DROP` of the given pose's cost lower
+    (:data:`SMALL_TURN_MIN_DROP` for a turn under :data:`SMALL_TURN_DEG`)."""
+    vector, lowest, given = _pattern_search(cost, ref_from_source)
     small = np.degrees(np.linalg.norm(vector)) < SMALL_TURN_DEG
     least_drop = SMALL_TURN_MIN_DROP if small else MIN_COST_DROP
-    worth_it = costs[point] <= (1 - least_drop) * costs[origin]
-    return vector if worth_it else np.zeros(3)
+    return vector if lowest <= (1 - least_drop) * given else np.zeros(3)
 
 
 def refined_poses(
@@ -230,3 +257,38 @@ def refined_poses(
         poses.append(turned(ref_from_source[index], vector))
         angles.append(float(np.degrees(np.linalg.norm(vector))))
     return np.stack(poses), np.array(angles)
+
+
+def refined_depth_scale(
+    source_view: np.ndarray,
+    reference_views: list[np.ndarray],
+    intrinsics: np.ndarray,
+    ref_from_source: np.ndarray,
+    depth: np.ndarray,
+) -> float:
+    """The factor of :data:`DEPTH_SCALES` (refined between its neighbours) under which ``depth``
+    lets the references, each with its rotation searched again from ``ref_from_source``, look
+    most like the source: the sum over references of each one's lowest :class:`PhotometricCost`
+    through ``depth`` times the factor. A minimum inside the range is refined by the parabola
+    through it and its neighbours (in log scale); one at an end is that end.
+
+    Args:
+        source_view: [3, H, W] in [0, 1]; reference_views: N of the same, at the same size.
+        intrinsics: [N+1, 3, 3] pixels at H x W, source first.
+        ref_from_source: [N, 4, 4] rigid, in the depth's unit (the refined poses).
+        depth: [H, W] the depth of the pass through those poses.
+    """
+    source = grey_view(source_view)
+    greys = [grey_view(view) for view in reference_views]
+    totals = np.zeros(len(DEPTH_SCALES))
+    for index, scale in enumerate(DEPTH_SCALES):
+        for view, grey in enumerate(greys):
+            cost = PhotometricCost(source, grey, intrinsics[0], intrinsics[view + 1], depth * scale)
+            totals[index] += _pattern_search(cost, ref_from_source[view])[1]
+    best = int(np.argmin(totals))
+    if best in (0, len(totals) - 1):
+        return float(DEPTH_SCALES[best])
+    before, at, after = totals[best - 1 : best + 2]
+    curvature = before - 2 * at + after
+    offset = 0.5 * (before - after) / curvature if curvature > 0 else 0.0
+    return float(DEPTH_SCALES[best] * DEPTH_SCALE_STEP**offset)

@@ -15,7 +15,9 @@ pass's depth feeds ``mvs2d_contract.rotation_refinement``, and :meth:`DepthEngin
 prepares the head again with the refined poses (the references' keys do not depend on them). At
 working resolutions of twice the model's default's pixels and more (480x640 for the bundled
 model's 288x384), the first pass and the search run at the default's pixel count and the second
-pass at the working resolution (``rotation_refinement.first_pass_resolution``).
+pass at the working resolution (``rotation_refinement.first_pass_resolution``). Where a reference
+turned, :meth:`DepthEngine.finish` multiplies that pass's depth by its refined scale
+(``rotation_refinement.refined_depth_scale``) and says by how much.
 """
 
 import hashlib
@@ -57,7 +59,11 @@ from mvs2d_contract.onnx_io import (
     sampling_names,
 )
 from mvs2d_contract.poses import Axes, PoseConvention
-from mvs2d_contract.rotation_refinement import first_pass_resolution, refined_poses
+from mvs2d_contract.rotation_refinement import (
+    first_pass_resolution,
+    refined_depth_scale,
+    refined_poses,
+)
 from mvs2d_contract.runtime import (
     ModelSessions,
     PathChoice,
@@ -147,9 +153,10 @@ class DepthQuery:
 
 @dataclass(frozen=True)
 class Cameras:
-    """What a second pass needs to refine the references' rotations: every view at the first
-    pass's resolution (the working one, or a coarser one: ``final``) and its intrinsics there,
-    and the poses the first pass used."""
+    """What a refinement needs of one pass: every reference view at its resolution and the
+    views' intrinsics there, and poses: for the rotations' search, the poses the first pass
+    used (at the working resolution, or a coarser one: ``final``); for the depth's scale
+    (``PreparedInput.scale_search``), the refined ones at the working resolution."""
 
     reference_views: list[np.ndarray]
     """N images [3, H, W] float32 in [0, 1]."""
@@ -185,6 +192,9 @@ class PreparedInput:
     """Set where the query asks for refined rotations and this is its first pass."""
     rotation_corrections_deg: list[float] | None = None
     """Per reference, the angle its rotation was turned by (a refined second pass)."""
+    scale_search: Cameras | None = None
+    """Set on a refined pass whose references were turned: its views and intrinsics and the
+    refined poses, for :func:`~mvs2d_contract.rotation_refinement.refined_depth_scale`."""
 
     @property
     def shape_key(self) -> tuple[tuple[int, ...], ...]:
@@ -232,6 +242,9 @@ class DepthMaps:
     help (``service.reference_checks``)."""
     rotation_corrections_deg: list[float] | None = None
     """Per reference, the angle its rotation was turned by, where the query asked to refine."""
+    depth_scale_correction: float | None = None
+    """Where the query asked to refine: the factor the depth was multiplied by
+    (``mvs2d_contract.rotation_refinement.refined_depth_scale``; 1 where no reference turned)."""
 
 
 def _batched(name: str, batch: list[PreparedInput], keys: dict[bytes, ReferenceKeys]) -> np.ndarray:
@@ -398,9 +411,7 @@ class DepthEngine:
         checked_at = time.perf_counter()
         first_size = first_pass_resolution(size, default_pixels) if query.refine_rotations else size
         depth_scale = 1.0 / (per_metre * query.unit_scale)
-        item, intrinsics = self._inputs_at(
-            request, size, depth_scale, first_size == size and query.refine_rotations
-        )
+        item, intrinsics = self._inputs_at(request, size, depth_scale, query.refine_rotations)
         item.timings["preprocess"] += checked_at - started
         item.warnings = principal_point_warnings(k, request.image_sizes)
         if self.multi_view:
@@ -495,12 +506,14 @@ class DepthEngine:
         timings = dict(item.timings, refine=time.perf_counter() - started)
         if again:
             timings["first_inference"] = timings.pop("inference")
+        views = target.cameras.reference_views  # a target is always prepared to be refined
         refined = replace(
             target,
             feed=feed,
             cameras=None,
             timings=timings,
             rotation_corrections_deg=angles.tolist(),
+            scale_search=Cameras(views, intrinsics, poses) if turned else None,
         )
         return refined, again
 
@@ -580,19 +593,35 @@ class DepthEngine:
         return found
 
     def finish(self, item: PreparedInput, outputs: dict[str, np.ndarray]) -> DepthMaps:
-        """Back to the source size and the caller's units."""
+        """Back to the source size and the caller's units, the depth first multiplied by its
+        refined scale where a refined pass turned a reference (``scale_search``)."""
         started = time.perf_counter()
+        timings = dict(item.timings)
+        scale = 1.0
+        if item.scale_search is not None:
+            cameras = item.scale_search
+            scale = refined_depth_scale(
+                item.feed["source"][0],
+                cameras.reference_views,
+                cameras.intrinsics,
+                cameras.ref_from_source,
+                outputs["depth"],
+            )
+            timings["refine"] += time.perf_counter() - started
+            started = time.perf_counter()
+        to_caller = item.depth_scale * scale
         mode = self.options.output_interpolation
         resize = lambda name: resize_output(outputs[name], item.source_size, mode)  # noqa: E731
-        uncertainty = resize("uncertainty") * item.depth_scale if "uncertainty" in outputs else None
+        uncertainty = resize("uncertainty") * to_caller if "uncertainty" in outputs else None
         result = DepthMaps(
-            depth=(resize("depth") * item.depth_scale).astype(np.float32),
+            depth=(resize("depth") * to_caller).astype(np.float32),
             confidence=resize("confidence").astype(np.float32),
             uncertainty=None if uncertainty is None else uncertainty.astype(np.float32),
             working_resolution=item.working_resolution,
-            timings=dict(item.timings),
+            timings=timings,
             warnings=list(item.warnings),
             rotation_corrections_deg=item.rotation_corrections_deg,
+            depth_scale_correction=None if item.rotation_corrections_deg is None else scale,
         )
         if "first_inference" in result.timings:
             result.timings["inference"] += result.timings.pop("first_inference")

@@ -49,8 +49,8 @@ def depth_answer(
     encode_started: float,
 ) -> Response:
     """The answer body in ``output_format`` with X-Model-Id, X-Depth-Unit,
-    X-Working-Resolution, X-Rotation-Corrections-Deg (where rotations were refined) and (binary
-    formats) Server-Timing and X-Warnings headers."""
+    X-Working-Resolution, X-Rotation-Corrections-Deg and X-Depth-Scale-Correction (where
+    rotations were refined) and (binary formats) Server-Timing and X-Warnings headers."""
     timings = dict(maps.timings)
     unit = "m" if options.unit_scale == 1 else f"caller unit ({options.unit_scale:g} m)"
     height, width = maps.working_resolution
@@ -62,6 +62,7 @@ def depth_answer(
     corrections = maps.rotation_corrections_deg
     if corrections is not None:
         headers["X-Rotation-Corrections-Deg"] = ",".join(f"{a:.4f}" for a in corrections)
+        headers["X-Depth-Scale-Correction"] = f"{maps.depth_scale_correction:.4f}"
     if output_format == "json":
         m = engine.metadata
         timings["encode"] = time.perf_counter() - encode_started
@@ -80,6 +81,7 @@ def depth_answer(
             ),
             working_resolution=[height, width],
             rotation_corrections_deg=corrections,
+            depth_scale_correction=maps.depth_scale_correction,
             timings_ms={k: round(v * 1000, 3) for k, v in timings.items()},
             warnings=warnings,
             request_id=request_id,

@@ -100,11 +100,19 @@ class DepthJSONResponse(BaseModel):
         description="with refine_rotations: per reference, the angle in degrees its rotation "
         "was turned by (also the X-Rotation-Corrections-Deg header)",
     )
+    depth_scale_correction: float | None = Field(
+        None,
+        description="with refine_rotations: the factor the depth was multiplied by after the "
+        "pass through the refined poses, the one under which the references best match the "
+        "source (0.89 to 1.13; 1 where no reference was turned; also the "
+        "X-Depth-Scale-Correction header)",
+    )
     timings_ms: dict[str, float] = Field(
         description="milliseconds per stage: decode, preprocess (which includes decoding the "
         "references whose keys were not cached), geometry, queue, reference_keys (the keys of "
         "references not in the cache, for the whole batch), inference (both passes where "
-        "refine_rotations ran a second), refine (the rotations' search), postprocess, encode"
+        "refine_rotations ran a second), refine (the rotations' and the depth scale's searches), "
+        "postprocess, encode"
     )
     warnings: list[str] = Field(
         description="anything the service changed or ignored in the request, each view whose "

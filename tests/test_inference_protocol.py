@@ -91,8 +91,11 @@ def test_refined_rotations_are_a_response_parameter(server) -> None:
     )
     corrections = result.get_response()["parameters"]["rotation_corrections_deg"].split(",")
     assert len(corrections) == 2 and all(0 <= float(a) <= 2.0 for a in corrections)
+    scale = result.get_response()["parameters"]["depth_scale_correction"]
+    assert scale == 1.0 if max(map(float, corrections)) == 0 else 0.8 < scale < 1.2
     plain = client.infer("mvs2d", v2_inputs(True), parameters=PARAMETERS).get_response()
     assert "rotation_corrections_deg" not in plain["parameters"]
+    assert "depth_scale_correction" not in plain["parameters"]
 
 
 def test_metadata_and_health(server) -> None:

@@ -1,10 +1,13 @@
 """Each reference's rotation refined through the source's depth (``refine_rotations``): the search
 recovers a known rotation error with exact depth and leaves right poses alone, and the engine's
 second pass gives better depth from poses off by a degree, says by how much it turned each
-reference, is skipped where no reference turns, runs its first pass and search at about 288x384
-for working resolutions of twice as many pixels, and refuses a model without references."""
+reference, multiplies the depth by the factor under which the references match best (the search
+for it undoes a known scale error) and says by how much, is skipped where no reference turns,
+runs its first pass and search at about 288x384 for working resolutions of twice as many pixels,
+and refuses a model without references."""
 
 from collections.abc import Callable
+from dataclasses import replace
 
 import cv2
 import numpy as np
@@ -13,11 +16,13 @@ import pytest
 from model_export.data.pose_noise import perturb_references
 from mvs2d_contract import InputError, invert_rigid, scale_intrinsics
 from mvs2d_contract.rotation_refinement import (
+    DEPTH_SCALES,
     MAX_CORRECTION_DEG,
     MIN_COST_DROP,
     SMALL_TURN_MIN_DROP,
     first_pass_resolution,
     refine_rotation,
+    refined_depth_scale,
     refined_poses,
     rotation_matrix,
     turned,
@@ -60,6 +65,23 @@ def test_exact_depth_recovers_a_rotation_error() -> None:
     kept, kept_angles = refined_poses(*args, truth, depth)
     assert np.all(kept_angles == 0)
     np.testing.assert_allclose(kept, truth, atol=1e-12)
+
+
+@pytest.mark.parametrize("error", [0.92, 1.0, 1.07])
+def test_the_depth_scale_search_finds_how_far_off_the_depth_is(error: float) -> None:
+    """The sample room's true depth of view 0 times ``error``, with true poses: the factor that
+    lets its references match best undoes the error to within 1.5% (the factors' step is 4.1%);
+    a depth far off beyond the factors' range gets the range's end."""
+    f = example_views((0, 1, 2))
+    depth = cv2.resize(f["depth"], SIZE[::-1], interpolation=cv2.INTER_NEAREST)
+    depth[depth <= 0] = 100.0
+    k = scale_intrinsics(f["K"], (480, 640), SIZE)
+    world_to_camera = invert_rigid(f["poses"])
+    truth = np.stack([world_to_camera[v] @ f["poses"][0] for v in (1, 2)])
+    views = [network_view(image) for image in f["images"]]
+    args = (views[0], views[1:], np.stack([k] * 3), truth)
+    assert refined_depth_scale(*args, depth * error) == pytest.approx(1 / error, rel=0.015)
+    assert refined_depth_scale(*args, depth * 0.7) == DEPTH_SCALES[-1]
 
 
 TARGET = np.radians(0.5) * np.array([0.0, 1.0, 0.0])
@@ -131,8 +153,9 @@ def bundled() -> DepthEngine:
 def test_the_second_pass_mends_poses_off_by_a_degree(bundled: DepthEngine) -> None:
     """The bundled model on the sample room, its references perturbed by 1 degree and 2 cm (as
     ``mvs2d-eval --pose-noise 1,0.02`` does, six seeds): refining lowers AbsRel against the true
-    depth for every seed and its mean by over a fifth (measured: 0.120 -> 0.087), and reports
-    each reference's turn."""
+    depth for every seed and its mean by over half (measured: 0.120 -> 0.049; 0.087 with the
+    rotations alone, without the depth's scale), and reports each reference's turn and the
+    depth's factor."""
     f = example_views((0, 1, 2))
     world_to_camera = invert_rigid(f["poses"])
     gt = f["depth"]
@@ -145,10 +168,12 @@ def test_the_second_pass_mends_poses_off_by_a_degree(bundled: DepthEngine) -> No
             scores.append(np.mean(np.abs(maps.depth[valid] - gt[valid]) / gt[valid]))
             corrections = maps.rotation_corrections_deg
             assert (corrections is None) == (not refine)
+            assert (maps.depth_scale_correction is None) == (not refine)
         assert len(corrections) == 2 and all(0 <= a <= MAX_CORRECTION_DEG for a in corrections)
+        assert DEPTH_SCALES[0] <= maps.depth_scale_correction <= DEPTH_SCALES[-1]
         assert maps.timings["refine"] > 0 and "first_inference" not in maps.timings
     assert all(r < p for r, p in zip(refined, plain, strict=True)), (plain, refined)
-    assert np.mean(refined) < 0.8 * np.mean(plain), (plain, refined)
+    assert np.mean(refined) < 0.5 * np.mean(plain), (plain, refined)
 
 
 def test_right_poses_run_once_and_keep_their_depth(bundled: DepthEngine) -> None:
@@ -160,8 +185,27 @@ def test_right_poses_run_once_and_keep_their_depth(bundled: DepthEngine) -> None
     plain = bundled.estimate(room_query(f, poses))
     refined = bundled.estimate(room_query(f, poses, refine_rotations=True))
     assert refined.rotation_corrections_deg == [0.0, 0.0]
+    assert refined.depth_scale_correction == 1.0
     np.testing.assert_array_equal(refined.depth, plain.depth)
     assert refined.timings["refine"] > 0 and "first_inference" not in refined.timings
+
+
+def test_the_depth_is_multiplied_by_the_factor_it_reports(bundled: DepthEngine) -> None:
+    """Where a reference turned, the answer is the refined pass's depth (and nothing else of it)
+    times ``depth_scale_correction``: the same steps finished without the scale search give the
+    depth divided by it and the same confidence."""
+    f = example_views((0, 1, 2))
+    noisy = perturb_references(invert_rigid(f["poses"]), 1.0, 0.02, np.random.default_rng(1))
+    item = bundled.prepare(room_query(f, noisy, refine_rotations=True))
+    item, again = bundled.second_pass(item, bundled.infer([item])[0])
+    assert again and item.scale_search is not None
+    outputs = bundled.infer([item])[0]
+    scaled = bundled.finish(item, outputs)
+    unscaled = bundled.finish(replace(item, scale_search=None), outputs)
+    factor = scaled.depth_scale_correction
+    assert factor != 1.0 and unscaled.depth_scale_correction == 1.0
+    np.testing.assert_allclose(scaled.depth, unscaled.depth * factor, rtol=1e-6)
+    np.testing.assert_array_equal(scaled.confidence, unscaled.confidence)
 
 
 def test_the_first_pass_is_coarser_only_far_above_the_default() -> None:
@@ -201,7 +245,7 @@ def test_a_fine_working_resolution_searches_at_the_default(bundled: DepthEngine)
     plain = estimate(noisy, (480, 640), False)
     assert np.abs(fine.depth - plain.depth).max() > 0.01
     right = estimate(world_to_camera, (480, 640), True)
-    assert right.rotation_corrections_deg == [0.0, 0.0]
+    assert right.rotation_corrections_deg == [0.0, 0.0] and right.depth_scale_correction == 1.0
     np.testing.assert_array_equal(right.depth, estimate(world_to_camera, (480, 640), False).depth)
     assert right.timings["refine"] > 0 and "first_inference" not in right.timings
 

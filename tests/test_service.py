@@ -166,19 +166,26 @@ def test_a_reference_with_alpha_says_so_every_time(server) -> None:
 
 def test_refined_rotations_are_reported(server) -> None:
     """``refine_rotations`` says how far each reference was turned (zero where no turn was worth
-    a second pass), in JSON and in a binary answer's header; without it neither appears."""
+    a second pass) and the factor the depth was multiplied by (1 where none turned), in JSON and
+    in a binary answer's headers; without it none of these appears."""
     url, _ = server
     meta = metadata(working_resolution=[96, 128], refine_rotations=True)
     body = httpx.post(f"{url}/depth", **multipart(jpeg_bytes(), meta), timeout=60).json()
     corrections = body["rotation_corrections_deg"]
     assert len(corrections) == 2 and all(0 <= a <= 2.0 for a in corrections)
     assert body["timings_ms"]["refine"] > 0
+    scale = body["depth_scale_correction"]
+    assert scale == 1.0 if max(corrections) == 0 else 0.8 < scale < 1.2
     png = httpx.post(f"{url}/depth?format=png", **multipart(jpeg_bytes(), meta), timeout=60)
     header = png.headers["x-rotation-corrections-deg"]
     assert [float(a) for a in header.split(",")] == pytest.approx(corrections, abs=1e-4)
+    assert float(png.headers["x-depth-scale-correction"]) == pytest.approx(scale, abs=1e-4)
     plain = metadata(working_resolution=[96, 128])
-    body = httpx.post(f"{url}/depth", **multipart(jpeg_bytes(), plain), timeout=60).json()
-    assert "rotation_corrections_deg" not in body
+    answer = httpx.post(f"{url}/depth", **multipart(jpeg_bytes(), plain), timeout=60)
+    assert "rotation_corrections_deg" not in answer.json()
+    assert "depth_scale_correction" not in answer.json()
+    png = httpx.post(f"{url}/depth?format=png", **multipart(jpeg_bytes(), plain), timeout=60)
+    assert "x-depth-scale-correction" not in png.headers
 
 
 def test_an_exif_orientation_is_reported_every_time(server) -> None:
@@ -261,6 +268,7 @@ def bad_requests() -> list[tuple[str, dict, int, str]]:
     """(name, httpx.post kwargs, status, text the detail must contain)."""
     good = jpeg_bytes()
     tiny = cv2.imencode(".png", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
+    smallest = cv2.imencode(".png", np.zeros((32, 32, 3), np.uint8))[1].tobytes()
     meta = metadata()
     f = example_views()
     singular = f["poses"].copy()
@@ -315,6 +323,12 @@ def bad_requests() -> list[tuple[str, dict, int, str]]:
         ("gif", multipart([b"GIF89a" + b"\x00" * 20, *good[1:]], meta), 415, "not a JPEG or PNG"),
         ("empty source", multipart([b"", *good[1:]], meta), 400, "empty image"),
         (
+            "8x8 reference",
+            multipart([good[0], tiny, good[2]], meta),
+            422,
+            "references[0]: 8x8 image: each side must be at least 32 pixels",
+        ),
+        (
             "zero references",
             multipart(good[:1], metadata(poses=f["poses"][:1].tolist())),
             422,
@@ -322,7 +336,7 @@ def bad_requests() -> list[tuple[str, dict, int, str]]:
         ),
         (
             "50 references",
-            multipart([good[0]] + [tiny] * 50, metadata(poses=[f["poses"][0].tolist()] * 51)),
+            multipart([good[0]] + [smallest] * 50, metadata(poses=[f["poses"][0].tolist()] * 51)),
             422,
             "50 given; at most 16",
         ),

@@ -129,6 +129,7 @@ async def infer(request: Request, state: State) -> Response:
         meta["parameters"]["rotation_corrections_deg"] = ",".join(
             f"{a:.4f}" for a in result.maps.rotation_corrections_deg
         )
+        meta["parameters"]["depth_scale_correction"] = round(result.maps.depth_scale_correction, 4)
     body, header_length = await run_in_threadpool(infer_response, parsed, result.maps, meta)
     if header_length is None:
         return Response(body, media_type="application/json")

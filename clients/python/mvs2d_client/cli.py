@@ -99,6 +99,8 @@ def depth_command(args: argparse.Namespace) -> int:
     if result.rotation_corrections_deg is not None:
         turned = ", ".join(f"{a:.2f}" for a in result.rotation_corrections_deg)
         print(f"references' rotations refined by {turned} degrees")
+    if result.depth_scale_correction is not None:
+        print(f"depth multiplied by {result.depth_scale_correction:.4f} after refining")
     print(units_line(unit_scale))
     return 0
 

@@ -40,6 +40,9 @@ class DepthResult:
     warnings: list[str] = field(default_factory=list)
     rotation_corrections_deg: list[float] | None = None
     """With ``refine_rotations``: per reference, the angle its rotation was turned by."""
+    depth_scale_correction: float | None = None
+    """With ``refine_rotations``: the factor the server multiplied the depth by after the pass
+    through the refined rotations (1 where none turned)."""
 
 
 @dataclass(frozen=True)
@@ -131,6 +134,7 @@ def parse_depth_response(response: httpx.Response) -> DepthResult:
     height, _, width = response.headers.get("x-working-resolution", "0x0").partition("x")
     warnings = response.headers.get("x-warnings")
     corrections = response.headers.get("x-rotation-corrections-deg")
+    scale = response.headers.get("x-depth-scale-correction")
     return DepthResult(
         depth=arrays["depth"],
         confidence=arrays["confidence"],
@@ -144,6 +148,7 @@ def parse_depth_response(response: httpx.Response) -> DepthResult:
         rotation_corrections_deg=[float(a) for a in corrections.split(",")]
         if corrections
         else None,
+        depth_scale_correction=float(scale) if scale else None,
     )
 
 

@@ -241,6 +241,7 @@ def test_refined_rotations_come_back(server, views, capsys, tmp_path) -> None:
         result = client.depth(**frames_request(views), refine_rotations=True)
         plain = client.depth(**frames_request(views))
     assert len(result.rotation_corrections_deg) == 2 and plain.rotation_corrections_deg is None
+    assert 0.8 < result.depth_scale_correction < 1.2 and plain.depth_scale_correction is None
     pose_files = []
     for index, pose in enumerate(views["poses"]):
         pose_files.append(tmp_path / f"pose{index}.txt")
@@ -251,7 +252,9 @@ def test_refined_rotations_come_back(server, views, capsys, tmp_path) -> None:
     command += ["--intrinsics", str(EXAMPLE / "intrinsics.txt"), "--refine-rotations"]
     command += ["--pose-convention", "world_to_camera", "--poses", *map(str, pose_files)]
     assert main([*command, "--working-resolution", "96x128", "--out", str(tmp_path / "d.npy")]) == 0
-    assert "references' rotations refined by " in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "references' rotations refined by " in printed
+    assert "depth multiplied by " in printed
 
 
 def offline_depth_command(views: dict, tmp_path: Path, intrinsics: Path, out: Path) -> list[str]:
