@@ -6,7 +6,8 @@ perturbed by 1 degree / 2 cm (as ``mvs2d-eval --pose-noise 1,0.02``), side by si
         [--resolutions 288x384,480x640] [--seeds 3]
 
 Prints the CPU first, then per working resolution and case the median seconds end to end, the
-search (``refine``) and the inference, over the repeats and seeds (after one untimed round),
+searches (``refine``: the rotations', and the depth factor's where a reference turned) and the
+inference, over the repeats and seeds (after one untimed round),
 and each case's ratio to the plain request, and how many requests turned a reference. Where the
 poses are right the search usually turns nothing and the second pass is skipped; from twice the
 model's default working resolution's pixels up (480x640 for the bundled 288x384) the first pass

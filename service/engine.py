@@ -146,8 +146,9 @@ class DepthQuery:
     aspect ratio."""
     refine_rotations: bool = False
     """Run twice: the references' rotations refined through the first pass's depth
-    (``mvs2d_contract.rotation_refinement``). For poses off by about a degree; once where no
-    correction is worth making, unless the first pass ran at a coarser size
+    (``mvs2d_contract.rotation_refinement``), the depth then multiplied by its refined factor
+    where a reference turned (``refined_depth_scale``). For poses off by about a degree; once
+    where no correction is worth making, unless the first pass ran at a coarser size
     (``first_pass_resolution``)."""
 
 

@@ -49,11 +49,12 @@ class DepthOptions(BaseModel):
         "the first pass's depth, then run again (translations kept; a correction only where it "
         "removes 4% of the photometric difference, 10% for a turn under half a degree, and no "
         "second pass where none does; from twice the default working resolution's pixels up "
-        "the first pass and the search run at the default's size). For poses off by about a "
-        "degree (SLAM, phone AR): with the bundled model on the synthetic test split at "
-        "288x384 it takes AbsRel under 1 degree / 2 cm of error from 0.157 to 0.141, and that "
-        "of correct poses from 0.112 to 0.115; at 192x256 it does not pay. The answer gives "
-        "each correction's angle.",
+        "the first pass and the search run at the default's size; where a reference turned, "
+        "the depth is then multiplied by the factor, 0.89 to 1.13, under which the references "
+        "match best). For poses off by about a degree (SLAM, phone AR): with the bundled model "
+        "on the synthetic test split at 288x384 it takes AbsRel under 1 degree / 2 cm of error "
+        "from 0.157 to 0.136, and that of correct poses from 0.112 to 0.110. The answer gives "
+        "each correction's angle and the depth's factor.",
     )
     format: OutputFormat | None = Field(
         None, description="Answer format (also as ?format= or via Accept): npz, json or png."

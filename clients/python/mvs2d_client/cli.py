@@ -146,7 +146,8 @@ def request_options() -> argparse.ArgumentParser:
         action="store_true",
         help="for poses off by about a degree (SLAM, phone AR): each reference's rotation is "
         "refined through a first pass's depth and the network runs again where one turned "
-        "(from twice the model's default resolution's pixels up, the first pass is at the default)",
+        "(from twice the model's default resolution's pixels up, the first pass is at the "
+        "default), its depth then multiplied by the factor under which the references match best",
     )
     return options
 
