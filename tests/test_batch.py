@@ -103,7 +103,8 @@ def test_the_plan_names_frames_given_fewer_references(tmp_path: Path) -> None:
 
 def test_the_actor_asks_what_the_options_say(tmp_path: Path, exported_models) -> None:
     """--working-resolution and --refine-rotations reach every frame's query: the actor's depth
-    is the engine's for the same request, not the default one's."""
+    is the engine's for the same request, not the default one's, and the frame's
+    ``_refinement.json`` holds the engine's corrections and factor."""
     from mvs2d_batch.plan import plan
     from mvs2d_batch.run import DepthActor, RequestOptions, read_frame
 
@@ -119,7 +120,13 @@ def test_the_actor_asks_what_the_options_say(tmp_path: Path, exported_models) ->
     job = read_frame(rows[0], options)
     assert job.query.working_resolution == (64, 96) and job.query.refine_rotations
     engine = DepthEngine(Path(model), EngineOptions(intra_op_threads=2, provider="cpu"))
-    np.testing.assert_allclose(written, engine.estimate(job.query).depth, atol=1e-5)
+    expected = engine.estimate(job.query)
+    np.testing.assert_allclose(written, expected.depth, atol=1e-5)
+    record = json.loads((tmp_path / "out" / f"{FRAMES[0]}_refinement.json").read_text())
+    assert record == {
+        "rotation_corrections_deg": expected.rotation_corrections_deg,
+        "depth_scale_correction": expected.depth_scale_correction,
+    }
     default = engine.estimate(read_frame(rows[0], RequestOptions()).query).depth
     assert np.abs(written - default).max() > 1e-3
 

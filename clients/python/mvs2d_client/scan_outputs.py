@@ -1,8 +1,9 @@
 """The files ``mvs2d-client scan`` writes per frame, and reading them back for fusion.
 
 Per frame ``<name>``: ``_confidence.npy``, ``_preview.png``, ``.ply`` (camera frame),
-``_depth.npy`` (float32, the poses' unit) and, last, ``_depth.png`` (16-bit millimetres of metric
-depth), whose presence marks the frame done. ``scan.json``: the settings the first run that
+``_depth.npy`` (float32, the poses' unit), with refined rotations ``_refinement.json`` (each
+reference's correction in degrees and the depth's factor), and, last, ``_depth.png`` (16-bit
+millimetres of metric depth), whose presence marks the frame done. ``scan.json``: the settings the first run that
 wrote frames there made them with.
 """
 
@@ -19,14 +20,18 @@ from mvs2d_client.scene import Frame, Scene, opencv_world_to_camera
 
 class DepthMapsLike(Protocol):
     """What a frame's files are made of: [H, W] float32 ``depth`` (pose units) and
-    ``confidence`` (the SDK's DepthResult, or the engine's DepthMaps in ``mvs2d-batch``)."""
+    ``confidence``, and where rotations were refined what that did (the SDK's DepthResult, or
+    the engine's DepthMaps in ``mvs2d-batch``)."""
 
     depth: np.ndarray
     confidence: np.ndarray
+    rotation_corrections_deg: list[float] | None
+    depth_scale_correction: float | None
 
 
 SETTINGS_FILE = "scan.json"
 DONE_SUFFIX = "_depth.png"
+REFINEMENT_SUFFIX = "_refinement.json"
 
 
 def frame_settings(
@@ -111,6 +116,12 @@ def write_frame(
         min_confidence,
     )
     data.write_npy(out / f"{stem}_depth.npy", result.depth)
+    if result.rotation_corrections_deg is not None:
+        refinement = {
+            "rotation_corrections_deg": result.rotation_corrections_deg,
+            "depth_scale_correction": result.depth_scale_correction,
+        }
+        data.atomic_write(out / f"{stem}{REFINEMENT_SUFFIX}", json.dumps(refinement).encode())
     data.write_depth_png(out / f"{stem}{DONE_SUFFIX}", result.depth * metres_per_unit)
 
 

@@ -1,5 +1,6 @@
 """``mvs2d-client scan`` over a generated ScanNet-style folder: outputs, resume, --eval."""
 
+import json
 import re
 from pathlib import Path
 
@@ -132,6 +133,25 @@ def test_scan_runs_at_the_working_resolution_asked_for(server, tmp_path: Path, c
     assert main([*scan, "--out", str(tmp_path / "odd"), "--working-resolution", "100x128"]) == 1
     refused = capsys.readouterr().out
     assert "0 frames written" in refused and "working_resolution" in refused
+
+
+def test_refined_rotations_are_recorded_per_frame(server, tmp_path: Path, capsys) -> None:
+    """With --refine-rotations each frame's ``_refinement.json`` holds a correction per
+    reference and the depth's factor, as the server answered them; without it none is written."""
+    folder = make_scannet_folder(tmp_path / "scene")
+    scan = ["--server", server.url, "scan", str(folder), "--pose-convention", "camera_to_world"]
+    scan += ["--working-resolution", "64x96"]
+    assert main([*scan, "--out", str(tmp_path / "refined"), "--refine-rotations"]) == 0
+    assert main([*scan, "--out", str(tmp_path / "plain")]) == 0
+    capsys.readouterr()
+    for stem in ("000000", "000001", "000002"):
+        record = json.loads((tmp_path / "refined" / f"{stem}_refinement.json").read_text())
+        assert set(record) == {"rotation_corrections_deg", "depth_scale_correction"}
+        assert len(record["rotation_corrections_deg"]) == 2
+        factor = record["depth_scale_correction"]
+        assert 0.88 < factor < 1.13
+        assert factor == 1.0 or max(record["rotation_corrections_deg"]) > 0
+        assert not (tmp_path / "plain" / f"{stem}_refinement.json").exists()
 
 
 def test_resuming_with_other_settings_says_so(server, tmp_path: Path, capsys) -> None:
