@@ -162,7 +162,7 @@ class Cameras:
     reference_views: list[np.ndarray]
     """N images [3, H, W] float32 in [0, 1]."""
     intrinsics: np.ndarray
-    """[N+1, 3, 3] pixels at the first pass's resolution, source first."""
+    """[N+1, 3, 3] pixels at the views' resolution, source first."""
     ref_from_source: np.ndarray
     """[N, 4, 4] in the model's depth unit."""
     final: "FinalPass | None" = None
@@ -190,7 +190,9 @@ class PreparedInput:
     """What limits the answer: principal points outside their images, references that cannot
     help (``service.reference_checks``)."""
     cameras: Cameras | None = None
-    """Set where the query asks for refined rotations and this is its first pass."""
+    """Set where the query asks for refined rotations and this is a pass not yet refined: the
+    first pass, and where that runs at a smaller size, the working-resolution pass it holds
+    (``Cameras.final``), whose views the depth's scale search uses."""
     rotation_corrections_deg: list[float] | None = None
     """Per reference, the angle its rotation was turned by (a refined second pass)."""
     scale_search: Cameras | None = None
