@@ -157,11 +157,15 @@ class EpipolarAttention(nn.Module):
         trained_views: int,
         stride: int,
         band: int = 1,
+        key_projection: bool = True,
     ) -> None:
+        """``key_projection``: whether the stage turns reference maps into keys itself (False
+        where a trunk of the references' own gives the keys: ``reference_trunk = "slim"``)."""
         super().__init__()
         att_channels = channels // reduction
+        self.key_channels = att_channels
         self.query = nn.Conv2d(channels, att_channels, 1)
-        self.key = nn.Conv2d(channels, att_channels, 1, bias=False)
+        self.key = nn.Conv2d(channels, att_channels, 1, bias=False) if key_projection else None
         self.mask_code = nn.Embedding(2, att_channels)
         self.depth_code = DepthCode(depth_code, num_hypotheses, att_channels)
         self.value_out = nn.Conv2d(att_channels, channels, 1)
@@ -183,6 +187,8 @@ class EpipolarAttention(nn.Module):
         They depend on one reference image alone, so a caller may compute them once per image
         and reuse them across requests (``service.reference_cache``).
         """
+        if self.key is None:
+            raise ValueError("this stage has no key projection: the references' trunk gives keys")
         return self.key(reference_features)
 
     def forward(

@@ -2,10 +2,15 @@
 
 The safetensors metadata holds ``format`` = ``mvs2d-checkpoint``, ``format_version`` and
 ``config`` (the :class:`MVS2DConfig` as JSON), so a file alone rebuilds its network.
+
+A *trunk file* (``format`` = ``mvs2d-reference-trunk``, written by
+``model_export.training.distill``) holds a slim reference trunk distilled for one checkpoint,
+named by its SHA-256 (``teacher_sha256``); :func:`load_checkpoint` joins the two.
 """
 
+import hashlib
 import json
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import torch
@@ -18,6 +23,9 @@ from model_export.mvs2d import MVS2D
 
 FORMAT = "mvs2d-checkpoint"
 FORMAT_VERSION = "1"
+TRUNK_FORMAT = "mvs2d-reference-trunk"
+TRUNK_PREFIX = "reference_trunk."
+"""Tensor names in a trunk file: as in the joined network's state."""
 
 
 class CheckpointError(ValueError):
@@ -122,10 +130,61 @@ def config_from_metadata(metadata: dict[str, str]) -> MVS2DConfig:
     return MVS2DConfig(**fields)
 
 
-def load_checkpoint(path: str | Path) -> MVS2D:
-    """Build the network stored in one of our checkpoints, weights loaded strictly, in eval mode."""
+def load_checkpoint(path: str | Path, reference_trunk: str | Path | None = None) -> MVS2D:
+    """Build the network stored in one of our checkpoints, weights loaded strictly, in eval mode.
+
+    ``reference_trunk``: a trunk file distilled for this very checkpoint (its SHA-256 must
+    match, else :class:`CheckpointError`); the network then takes its references' keys from it
+    (``reference_trunk = "slim"``) and drops the stages' own key projections."""
     config = config_from_metadata(read_checkpoint_metadata(path))
     state = _read_tensors(path)
+    if reference_trunk is not None:
+        if config.reference_trunk != "shared":
+            raise CheckpointError(f"{path} has its own reference trunk already")
+        config = replace(config, reference_trunk="slim")
+        state = {k: v for k, v in state.items() if not _is_key_projection(k)}
+        state |= read_trunk(reference_trunk, file_digest(path), str(path))
     model = MVS2D(config)
-    strict_load(model, state, str(path))
+    strict_load(
+        model, state, str(path) if reference_trunk is None else f"{path} + {reference_trunk}"
+    )
     return model.eval()
+
+
+def _is_key_projection(name: str) -> bool:
+    """Whether ``name`` is an attention stage's key projection (``attention.<stage>.key.*``)."""
+    parts = name.split(".")
+    return len(parts) == 4 and parts[0] == "attention" and parts[2] == "key"
+
+
+def read_trunk(path: str | Path, teacher_sha256: str, teacher: str) -> dict[str, torch.Tensor]:
+    """The tensors of a trunk file distilled for the checkpoint whose SHA-256 is
+    ``teacher_sha256`` (named ``teacher`` in errors), or :class:`CheckpointError`."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+    except (OSError, SafetensorError) as err:
+        raise CheckpointError(f"cannot read reference trunk {path}: {err}") from err
+    if metadata.get("format") != TRUNK_FORMAT:
+        raise CheckpointError(
+            f"{path} is not a reference trunk file (metadata format={metadata.get('format')!r})"
+        )
+    if metadata.get("teacher_sha256") != teacher_sha256:
+        raise CheckpointError(
+            f"{path} was distilled for {metadata.get('teacher_file')!r} "
+            f"(sha256 {metadata.get('teacher_sha256')}), not for {teacher} (sha256 {teacher_sha256})"
+        )
+    state = _read_tensors(path)
+    stray = sorted(k for k in state if not k.startswith(TRUNK_PREFIX))
+    if stray:
+        raise CheckpointError(f"{path} holds tensors outside {TRUNK_PREFIX}*: {_listing(stray)}")
+    return state
+
+
+def file_digest(path: str | Path) -> str:
+    """SHA-256 (hex) of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()

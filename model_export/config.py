@@ -7,6 +7,10 @@ from mvs2d_contract.sampling import LINE
 
 DEPTH_CODES: tuple[str, ...] = ("learned", "cosine", "linear", "uniform")
 ATTENTION_CANDIDATES: tuple[str, ...] = ("layer2", "layer3", "layer4")
+REFERENCE_TRUNKS: tuple[str, ...] = ("shared", "slim")
+"""What computes the references' keys: ``shared``, the feature extractor that also runs on the
+source (the original design); ``slim``, a trunk of their own
+(``model_export.reference_trunk``)."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +52,8 @@ class MVS2DConfig:
     """Where a band stage samples each hypothesis: feature cells along the line's normal, 0 (the
     line) among them. Its attention joins a hypothesis' samples as one softmax joins extra
     hypotheses (``model_export.attention.join_band``)."""
+    reference_trunk: str = "shared"
+    """What turns each reference into its keys: one of :data:`REFERENCE_TRUNKS`."""
 
     def __post_init__(self) -> None:
         if self.depth_code not in DEPTH_CODES:
@@ -68,6 +74,12 @@ class MVS2DConfig:
         stray = [layer for layer in self.band_layers if layer not in self.attention_layers]
         if stray:
             raise ValueError(f"band_layers must be among attention_layers, got {stray}")
+        if self.reference_trunk not in REFERENCE_TRUNKS:
+            raise ValueError(
+                f"reference_trunk must be one of {REFERENCE_TRUNKS}, got {self.reference_trunk!r}"
+            )
+        if self.reference_trunk != "shared" and not self.attention_layers:
+            raise ValueError("a variant without attention layers has no reference trunk")
         if 0.0 not in self.band_offsets or len(set(self.band_offsets)) != len(self.band_offsets):
             raise ValueError(f"band_offsets must hold 0 and no repeats, got {self.band_offsets}")
 

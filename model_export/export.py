@@ -282,6 +282,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--variant", choices=sorted(RELEASE_VARIANTS), help="with --official-checkpoint"
     )
+    parser.add_argument(
+        "--reference-trunk",
+        type=Path,
+        metavar="TRUNK",
+        help="with --checkpoint: a slim reference trunk distilled for it (mvs2d-distill); the "
+        "references' keys then come from it",
+    )
     parser.add_argument("--out", type=output_file, required=True)
     parser.add_argument("--training-data", help="what the weights were trained on (metadata)")
     parser.add_argument(
@@ -333,6 +340,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--working-resolutions: {err}")
         if not (args.validation_scenes or args.validation_frames):
             parser.error("--working-resolutions needs validation data (--validation-scenes N)")
+    if args.reference_trunk and not args.checkpoint:
+        parser.error("--reference-trunk needs --checkpoint (the one it was distilled for)")
     try:
         if args.official_checkpoint:
             if not args.variant:
@@ -343,9 +352,11 @@ def main(argv: list[str] | None = None) -> int:
                 args.variant, "ScanNet"
             )
         else:
-            model = load_checkpoint(args.checkpoint)
+            model = load_checkpoint(args.checkpoint, args.reference_trunk)
             metadata = read_checkpoint_metadata(args.checkpoint)
             weights = metadata.get("weights", f"mvs2d checkpoint {args.checkpoint.name}")
+            if args.reference_trunk:
+                weights += f"; references' keys from the slim trunk {args.reference_trunk.name}"
             training_data = args.training_data or metadata.get("training_data", "unknown")
     except CheckpointError as err:
         print(f"mvs2d-export: {err}", file=sys.stderr)

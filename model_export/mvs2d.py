@@ -10,6 +10,7 @@ from torch import nn
 from model_export.attention import EpipolarAttention
 from model_export.config import MVS2DConfig
 from model_export.decoder import DepthDecoder, DepthRegressor, FeatureUNet, Refinement
+from model_export.reference_trunk import SlimReferenceTrunk
 from model_export.resnet import STAGE_CHANNELS, STAGE_STRIDES, STAGES, ResNet18
 from mvs2d_contract.onnx_io import matching_logits_name, reference_keys_name, sampling_feed
 
@@ -30,9 +31,11 @@ class MVS2D(nn.Module):
     """The network. One instance takes any N >= 1 references and any H, W that are multiples of 32.
 
     Submodules: ``feature_extractor`` (ResNet-18 cut after the last attention stage, run on every
-    view), ``depth_encoder`` (ResNet-18 on the source), ``attention`` (one
-    :class:`EpipolarAttention` per fused stage), ``decoder``, ``unet``, ``depth_regressor`` and
-    ``refine``. Buffers: ``depth_hypotheses`` [D] and ``depth_anchors`` [A], far to near.
+    view, or on the source alone where ``reference_trunk`` is set), ``depth_encoder`` (ResNet-18
+    on the source), ``attention`` (one :class:`EpipolarAttention` per fused stage), ``decoder``,
+    ``unet``, ``depth_regressor``, ``refine`` and, for ``config.reference_trunk == "slim"``,
+    ``reference_trunk`` (:class:`SlimReferenceTrunk`: the references' keys). Buffers:
+    ``depth_hypotheses`` [D] and ``depth_anchors`` [A], far to near.
     """
 
     def __init__(self, config: MVS2DConfig) -> None:
@@ -41,6 +44,7 @@ class MVS2D(nn.Module):
         layers = config.attention_layers
         self.feature_extractor = ResNet18(last_stage=layers[-1]) if layers else None
         self.depth_encoder = ResNet18()
+        slim = config.reference_trunk == "slim"
         self.attention = nn.ModuleDict(
             {
                 name: EpipolarAttention(
@@ -51,9 +55,15 @@ class MVS2D(nn.Module):
                     trained_views=config.trained_views,
                     stride=STAGE_STRIDES[name],
                     band=len(config.sampling_offsets(name)),
+                    key_projection=not slim,
                 )
                 for name in layers
             }
+        )
+        self.reference_trunk = (
+            SlimReferenceTrunk({name: self.attention[name].key_channels for name in layers})
+            if slim
+            else None
         )
         self.decoder = DepthDecoder()
         out_channels = DEPTH_FEATURES + (1 if config.confidence_head else 0)
@@ -132,10 +142,13 @@ class MVS2D(nn.Module):
         All views go through the feature extractor in one batch, as in the original release
         (in training its batch norms take statistics over them all); the exported graph runs
         the references apart instead (:meth:`reference_keys`, then :meth:`forward_keyed`),
-        which in eval mode computes the same.
+        which in eval mode computes the same. With a slim ``reference_trunk`` the references
+        go through it alone and the source through the feature extractor.
         """
         if self.feature_extractor is None:
             return self.forward_keyed(source, {}, sampling)
+        if self.reference_trunk is not None:
+            return self.forward_keyed(source, self.reference_keys(references), sampling)
         batch, count = references.shape[:2]
         views = torch.cat([source.unsqueeze(1), references], dim=1).flatten(0, 1)
         source_maps, keys = {}, {}
@@ -162,11 +175,15 @@ class MVS2D(nn.Module):
         may be given None).
 
         Each reference's keys depend on that image alone (the feature extractor, then the
-        stage's key projection), so a server may compute them once per image and reuse them.
+        stage's key projection; or the slim ``reference_trunk``), so a server may compute them
+        once per image and reuse them.
         """
         if self.feature_extractor is None:
             return {}
         batch, count = references.shape[:2]
+        if self.reference_trunk is not None:
+            keys = self.reference_trunk(references.flatten(0, 1))
+            return {name: k.reshape(batch, count, *k.shape[1:]) for name, k in keys.items()}
         maps = self.matching_maps(references.flatten(0, 1))
         return {
             name: self._stage_keys(name, stage_maps.reshape(batch, count, *stage_maps.shape[1:]))

@@ -47,21 +47,24 @@ class ResNet18(nn.Module):
 
     ``stem`` (conv1, bn1, relu) gives [B, 64, H/2, W/2]; ``layer1`` to ``layer4`` give
     [B, 64, H/4, W/4], [B, 128, H/8, W/8], [B, 256, H/16, W/16], [B, 512, H/32, W/32]
-    (``layer1`` is preceded by the 3x3/2 max pool).
+    (``layer1`` is preceded by the 3x3/2 max pool). ``width_divisor`` d divides every one of
+    those channel counts by d (a slimmer trunk: about 1/d^2 of the operations).
     """
 
-    def __init__(self, last_stage: str = "layer4") -> None:
+    def __init__(self, last_stage: str = "layer4", width_divisor: int = 1) -> None:
         super().__init__()
         if last_stage not in STAGES:
             raise ValueError(f"last_stage must be one of {STAGES}, got {last_stage!r}")
-        self.conv1 = nn.Conv2d(3, 64, 7, stride=2, padding=3, bias=False)
-        self.bn1 = nn.BatchNorm2d(64)
+        self.channels = {name: count // width_divisor for name, count in STAGE_CHANNELS.items()}
+        """Output channels of ``stem`` and of each stage."""
+        self.conv1 = nn.Conv2d(3, self.channels["stem"], 7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(self.channels["stem"])
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
         self.stages: tuple[str, ...] = STAGES[: STAGES.index(last_stage) + 1]
-        in_channels = 64
+        in_channels = self.channels["stem"]
         for index, name in enumerate(self.stages):
-            channels = STAGE_CHANNELS[name]
+            channels = self.channels[name]
             stride = 1 if index == 0 else 2
             self.add_module(
                 name,
