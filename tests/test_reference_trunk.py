@@ -13,6 +13,7 @@ import torch
 from model_export.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from model_export.config import VARIANTS
 from model_export.export import main as export_main
+from model_export.evaluation import evaluate, network_predictor, synthetic_test_split
 from model_export.export import random_inputs
 from model_export.mvs2d import MVS2D
 from model_export.reference_trunk import SlimReferenceTrunk
@@ -31,6 +32,9 @@ from mvs2d_contract.onnx_io import load_model, split_graph
 from fixtures import deterministic_model
 
 VARIANT = "scannet_robust_band"
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+BUNDLED_CHECKPOINT = CHECKPOINTS / "mvs2d_scannet_synthetic.fp16.safetensors"
+SLIM_TRUNK = CHECKPOINTS / "mvs2d_scannet_synthetic.slim_references.fp16.safetensors"
 
 
 def _trunk_for(model: MVS2D, seed: int) -> SlimReferenceTrunk:
@@ -156,3 +160,23 @@ def test_distill_refuses_bad_settings(tmp_path: Path, capsys) -> None:
     assert "multiples of 32, got 100x320" in capsys.readouterr().err
     assert distill_main([*files, "--batch-size", "0"]) == 2
     assert "batch_size=0" in capsys.readouterr().err
+
+
+def test_the_committed_slim_trunk_stands_in_for_the_bundled_references() -> None:
+    """The committed trunk joins the committed checkpoint it was distilled for, and its depth on
+    rendered test scenes is about the teacher's; the same network with an undistilled trunk is
+    far off (what the distillation bought)."""
+    teacher = load_checkpoint(BUNDLED_CHECKPOINT)
+    slim = load_checkpoint(BUNDLED_CHECKPOINT, SLIM_TRUNK)
+    undistilled = load_checkpoint(BUNDLED_CHECKPOINT, SLIM_TRUNK)
+    undistilled.reference_trunk.load_state_dict(_trunk_for(teacher, seed=0).state_dict())
+    size = teacher.config.training_resolution
+    depth_range = (teacher.config.min_depth, teacher.config.max_depth)
+    abs_rel = {
+        name: evaluate(network_predictor(model), synthetic_test_split(4, size), size, depth_range)[
+            "abs_rel"
+        ]
+        for name, model in (("teacher", teacher), ("slim", slim), ("undistilled", undistilled))
+    }
+    assert abs_rel["slim"] < 1.1 * abs_rel["teacher"], abs_rel
+    assert abs_rel["undistilled"] > 1.5 * abs_rel["teacher"], abs_rel
