@@ -12,8 +12,8 @@ import torch
 
 from model_export.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from model_export.config import VARIANTS
-from model_export.export import main as export_main
 from model_export.evaluation import evaluate, network_predictor, synthetic_test_split
+from model_export.export import main as export_main
 from model_export.export import random_inputs
 from model_export.mvs2d import MVS2D
 from model_export.reference_trunk import SlimReferenceTrunk
