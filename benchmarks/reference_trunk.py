@@ -5,7 +5,7 @@ stage, and AbsRel on the synthetic test split and, where present, the real ScanN
     mvs2d-export --checkpoint checkpoints/mvs2d_scannet_synthetic.fp16.safetensors \\
         --reference-trunk checkpoints/mvs2d_scannet_synthetic.slim_references.fp16.safetensors \\
         --fp16-weights --validation-scenes 4 --working-resolutions 288x384 --out runs/slim.onnx
-    python benchmarks/reference_trunk.py --slim runs/slim.onnx [--path auto] [--repeats 7]
+    python benchmarks/reference_trunk.py --slim runs/slim.onnx [--path auto/auto] [--repeats 7]
 
 Speed is ``DepthEngine.estimate`` on a 640x480 request with the reference cache off (every
 reference runs its trunk, as in a fresh request), at the bundled model's default working size

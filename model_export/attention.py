@@ -191,6 +191,17 @@ class EpipolarAttention(nn.Module):
             raise ValueError("this stage has no key projection: the references' trunk gives keys")
         return self.key(reference_features)
 
+    def matching_logits(
+        self, query: torch.Tensor, keys: torch.Tensor, grid: torch.Tensor
+    ) -> torch.Tensor:
+        """Scaled dot products [B, N, D, h, w] of the queries [B, c, h, w] with the keys
+        [B, N, c, h, w] sampled at ``grid`` (as in :meth:`forward`), a band's samples joined."""
+        if self.layout == "similarity":
+            logits = similarity_logits(query, keys, grid)
+        else:
+            logits = sampled_logits(query, keys, grid, self.hypotheses_per_chunk)
+        return join_band(logits * self.scale, self.band)
+
     def forward(
         self,
         encoder_feature: torch.Tensor,
@@ -213,12 +224,7 @@ class EpipolarAttention(nn.Module):
             [B, C, h, w] fused depth-encoder feature, and the matching logits [B, N, D, h, w]
             (scaled dot products before the softmax over hypotheses).
         """
-        query = self.query(source_feature)  # [B, c, h, w]
-        if self.layout == "similarity":
-            logits = similarity_logits(query, keys, grid)
-        else:
-            logits = sampled_logits(query, keys, grid, self.hypotheses_per_chunk)
-        logits = join_band(logits * self.scale, self.band)
+        logits = self.matching_logits(self.query(source_feature), keys, grid)
         weights = logits.softmax(dim=2)
 
         # value(k) = depth_code[k] * mask_code[outside(k)]: split the weights by mask row

@@ -161,13 +161,7 @@ class MVS2D(nn.Module):
     def matching_maps(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
         """The feature extractor's maps [M, C, H/s, W/s] of images [M, 3, H, W] at each
         attention stage."""
-        x = self.feature_extractor.stem(images)  # [M, 64, H/2, W/2]
-        maps = {}
-        for name in self.feature_extractor.stages:
-            x = self.feature_extractor.stage(name, x)
-            if name in self.attention:
-                maps[name] = x
-        return maps
+        return self.feature_extractor.stage_maps(images, self.attention)
 
     def reference_keys(self, references: torch.Tensor | None) -> dict[str, torch.Tensor]:
         """What the network takes from the references: one key map [B, N, c, H/s, W/s] per

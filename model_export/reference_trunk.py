@@ -40,10 +40,5 @@ class SlimReferenceTrunk(nn.Module):
     def forward(self, images: torch.Tensor) -> dict[str, torch.Tensor]:
         """[M, 3, H, W] RGB in [0, 1] -> stage name -> keys [M, c, H/s, W/s] (s the stage's
         stride, c its key channels)."""
-        x = self.trunk.stem(images)
-        keys = {}
-        for name in self.trunk.stages:
-            x = self.trunk.stage(name, x)
-            if name in self.keys:
-                keys[name] = self.keys[name](x)
-        return keys
+        maps = self.trunk.stage_maps(images, self.keys)
+        return {name: self.keys[name](stage_map) for name, stage_map in maps.items()}

@@ -4,6 +4,8 @@ The original MVS2D checkpoints store two such trunks; keeping torchvision's name
 loadable without torchvision. No ``avgpool`` and no ``fc``: MVS2D uses the trunk as an encoder.
 """
 
+from collections.abc import Iterable
+
 import torch
 from torch import nn
 
@@ -83,3 +85,15 @@ class ResNet18(nn.Module):
         if name == "layer1":
             x = self.maxpool(x)
         return getattr(self, name)(x)
+
+    def stage_maps(self, images: torch.Tensor, names: Iterable[str]) -> dict[str, torch.Tensor]:
+        """[B, 3, H, W] -> stage name -> its map [B, C, H/s, W/s], for the stages in ``names``
+        (each among :attr:`stages`)."""
+        wanted = set(names)
+        x = self.stem(images)
+        maps = {}
+        for name in self.stages:
+            x = self.stage(name, x)
+            if name in wanted:
+                maps[name] = x
+        return maps

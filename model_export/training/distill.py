@@ -25,7 +25,6 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
-from model_export.attention import join_band, sampled_logits
 from model_export.checkpoint import TRUNK_FORMAT, TRUNK_PREFIX, file_digest, load_checkpoint
 from model_export.data.synthetic import SampleCache, SyntheticDataset, fill_cache
 from model_export.inputs import network_inputs
@@ -161,9 +160,7 @@ class KeyTargets:
         self, stage: str, query: torch.Tensor, keys: torch.Tensor, grid: torch.Tensor
     ) -> torch.Tensor:
         """Log-softmax over hypotheses [B, N, D, h, w] of one stage's attention."""
-        attention = self.teacher.attention[stage]
-        logits = sampled_logits(query, keys, grid, attention.hypotheses_per_chunk)
-        return join_band(logits * attention.scale, attention.band).log_softmax(dim=2)
+        return self.teacher.attention[stage].matching_logits(query, keys, grid).log_softmax(dim=2)
 
 
 def _square_root(moments: torch.Tensor) -> torch.Tensor:
