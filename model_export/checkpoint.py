@@ -160,15 +160,7 @@ def _is_key_projection(name: str) -> bool:
 def read_trunk(path: str | Path, teacher_sha256: str, teacher: str) -> dict[str, torch.Tensor]:
     """The tensors of a trunk file distilled for the checkpoint whose SHA-256 is
     ``teacher_sha256`` (named ``teacher`` in errors), or :class:`CheckpointError`."""
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            metadata = f.metadata() or {}
-    except (OSError, SafetensorError) as err:
-        raise CheckpointError(f"cannot read reference trunk {path}: {err}") from err
-    if metadata.get("format") != TRUNK_FORMAT:
-        raise CheckpointError(
-            f"{path} is not a reference trunk file (metadata format={metadata.get('format')!r})"
-        )
+    metadata = read_trunk_metadata(path)
     if metadata.get("teacher_sha256") != teacher_sha256:
         raise CheckpointError(
             f"{path} was distilled for {metadata.get('teacher_file')!r} "
@@ -179,6 +171,20 @@ def read_trunk(path: str | Path, teacher_sha256: str, teacher: str) -> dict[str,
     if stray:
         raise CheckpointError(f"{path} holds tensors outside {TRUNK_PREFIX}*: {_listing(stray)}")
     return state
+
+
+def read_trunk_metadata(path: str | Path) -> dict[str, str]:
+    """The metadata of a trunk file (``format`` checked), or :class:`CheckpointError`."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+    except (OSError, SafetensorError) as err:
+        raise CheckpointError(f"cannot read reference trunk {path}: {err}") from err
+    if metadata.get("format") != TRUNK_FORMAT:
+        raise CheckpointError(
+            f"{path} is not a reference trunk file (metadata format={metadata.get('format')!r})"
+        )
+    return metadata
 
 
 def file_digest(path: str | Path) -> str:

@@ -2,6 +2,7 @@
 joined network takes its references' keys from it (in PyTorch and in the exported graph), and
 ``mvs2d-distill`` trains one."""
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -9,8 +10,15 @@ import numpy as np
 import onnx
 import pytest
 import torch
+from safetensors import safe_open
+from safetensors.torch import load_file
 
-from model_export.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from model_export.checkpoint import (
+    CheckpointError,
+    file_digest,
+    load_checkpoint,
+    save_checkpoint,
+)
 from model_export.config import VARIANTS
 from model_export.evaluation import evaluate, network_predictor, synthetic_test_split
 from model_export.export import main as export_main
@@ -152,6 +160,44 @@ def test_distillation_lowers_the_key_loss(tmp_path: Path) -> None:
     assert all(torch.isfinite(v) for v in attention.values()) and "kl_layer2" in attention
     # Resuming with other settings is refused, naming them.
     assert distill_main([*files, *settings, *steps, "--resume", "--seed", "1"]) == 2
+
+
+def test_a_run_goes_on_from_a_trunk_file_and_records_it(
+    teacher_and_trunk, tmp_path: Path, capsys
+) -> None:
+    """``--init-trunk``: the student starts from the file's tensors (with no steps it writes them
+    back), the written trunk records the one it started from (nested, over two runs), and a
+    trunk distilled for another checkpoint, or a resume from another start, is refused."""
+    teacher_path, trunk_path, _ = teacher_and_trunk
+    tiny = ["--scenes", "2", "--height", "64", "--width", "96", "--batch-size", "1"]
+    no_steps = ["--key-steps", "0", "--attention-steps", "0", "--workers", "1"]
+
+    def run(teacher: Path, init: Path, name: str, *extra: str) -> tuple[int, Path]:
+        out = tmp_path / f"{name}.safetensors"
+        files = ["--checkpoint", str(teacher), "--out", str(out), "--run-dir", str(tmp_path / name)]
+        return distill_main([*files, "--init-trunk", str(init), *tiny, *no_steps, *extra]), out
+
+    code, second = run(teacher_path, trunk_path, "second")
+    assert code == 0
+    started, written = load_file(trunk_path), load_file(second)
+    assert started.keys() == written.keys()
+    assert all(torch.equal(started[name], written[name]) for name in started)
+    code, third = run(teacher_path, second, "third")
+    assert code == 0
+    with safe_open(str(third), framework="pt") as f:
+        record = json.loads(f.metadata()["init_trunk"])
+    assert record["file"] == "second.safetensors" and record["sha256"] == file_digest(second)
+    assert record["distillation"]["scenes"] == 2
+    assert record["init_trunk"]["sha256"] == file_digest(trunk_path)
+    assert record["init_trunk"]["distillation"]["scenes"] == DistillConfig().scenes
+    assert "init_trunk" not in record["init_trunk"]
+
+    assert run(teacher_path, trunk_path, "third", "--resume")[0] == 2
+    assert "holds other settings" in capsys.readouterr().err
+    other = tmp_path / "other.safetensors"
+    save_checkpoint(deterministic_model(VARIANT, gain=1.5), other)
+    assert run(other, trunk_path, "other")[0] == 2
+    assert "was distilled for 'teacher.safetensors'" in capsys.readouterr().err
 
 
 def test_distill_refuses_bad_settings(tmp_path: Path, capsys) -> None:

@@ -14,6 +14,10 @@ teacher's weights, frozen. Two phases, on rendered scenes, the teacher run besid
 The result is a *trunk file*: the student's tensors and, in its metadata, the SHA-256 of the
 teacher checkpoint it was distilled for (keys from another teacher's queries mean nothing);
 :func:`model_export.checkpoint.load_checkpoint` joins the two.
+
+A run may start from a trunk file distilled for the same teacher (``init_trunk``), to go on
+with other settings (a lower rate, another resolution: usually ``key_steps = 0``); the trunk it
+writes records the one it started from, and that one's own record, in ``init_trunk``.
 """
 
 import json
@@ -25,7 +29,14 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
-from model_export.checkpoint import TRUNK_FORMAT, TRUNK_PREFIX, file_digest, load_checkpoint
+from model_export.checkpoint import (
+    TRUNK_FORMAT,
+    TRUNK_PREFIX,
+    file_digest,
+    load_checkpoint,
+    read_trunk,
+    read_trunk_metadata,
+)
 from model_export.data.synthetic import SampleCache, SyntheticDataset, fill_cache
 from model_export.inputs import network_inputs
 from model_export.mvs2d import MVS2D
@@ -224,17 +235,27 @@ def distill(
     out: Path,
     workers: int = 2,
     resume: bool = False,
+    init_trunk: Path | None = None,
 ) -> Path:
     """Distil ``teacher_path``'s reference keys; writes the trunk file ``out`` (fp16) and returns
-    it. ``run_dir`` holds the scene pool (``pool/``), ``config.json`` and the run state
-    ``last.pt`` (every 100 steps; ``resume`` goes on from it)."""
+    it. ``run_dir`` holds the scene pool (``pool/``), ``config.json`` (the settings and the
+    SHA-256 of ``init_trunk``) and the run state ``last.pt`` (every 100 steps; ``resume`` goes
+    on from it). ``init_trunk``: a trunk file for the same teacher that the student starts
+    from (else it starts from a seeded random initialisation)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     state_path, config_path = run_dir / "last.pt", run_dir / "config.json"
+    teacher_sha256 = file_digest(teacher_path)
+    init_state = (
+        {} if init_trunk is None else read_trunk(init_trunk, teacher_sha256, str(teacher_path))
+    )
+    record = asdict(config) | {
+        "init_trunk_sha256": None if init_trunk is None else file_digest(init_trunk)
+    }
     if resume:
-        saved = DistillConfig(**json.loads(config_path.read_text()))
-        if saved != config:
+        saved = json.loads(config_path.read_text())
+        if saved != record:
             raise ValueError(f"{config_path} holds other settings: {saved}")
-    config_path.write_text(json.dumps(asdict(config), indent=1))
+    config_path.write_text(json.dumps(record, indent=1))
     teacher = load_checkpoint(teacher_path).float()
     if teacher.reference_trunk is not None or not teacher.config.attention_layers:
         raise ValueError(f"{teacher_path}: the teacher needs attention and its references' keys")
@@ -245,6 +266,10 @@ def distill(
     student = SlimReferenceTrunk(
         {s: teacher.attention[s].key_channels for s in teacher.attention}
     ).train()
+    if init_state:
+        student.load_state_dict(
+            {k.removeprefix(TRUNK_PREFIX): v.float() for k, v in init_state.items()}
+        )
     optimizer = torch.optim.Adam(student.parameters(), lr=config.key_learning_rate)
     start = 0
     if resume and state_path.exists():
@@ -268,7 +293,7 @@ def distill(
             log.info("step %d %s", step + 1, " ".join(f"{k} {v:.4f}" for k, v in losses.items()))
         if (step + 1) % 100 == 0 or step + 1 == config.steps:
             _save_state(state_path, student, optimizer, generator, step + 1)
-    write_trunk(student, teacher_path, config, out)
+    write_trunk(student, teacher_path, config, out, init_trunk)
     return out
 
 
@@ -294,11 +319,16 @@ def _save_state(
 
 
 def write_trunk(
-    student: SlimReferenceTrunk, teacher_path: Path, config: DistillConfig, out: Path
+    student: SlimReferenceTrunk,
+    teacher_path: Path,
+    config: DistillConfig,
+    out: Path,
+    init_trunk: Path | None = None,
 ) -> None:
     """The trunk file: the student's tensors in fp16 as ``reference_trunk.*``; metadata:
-    ``format``, ``teacher_sha256``, ``teacher_file`` (its name) and ``distillation`` (the
-    settings as JSON)."""
+    ``format``, ``teacher_sha256``, ``teacher_file`` (its name), ``distillation`` (the
+    settings as JSON) and, for a run that started from a trunk file, ``init_trunk`` (JSON: its
+    ``file`` name, ``sha256``, ``distillation`` and its own ``init_trunk`` where it has one)."""
     state = {
         TRUNK_PREFIX + name: (t.half() if t.is_floating_point() else t).contiguous()
         for name, t in student.state_dict().items()
@@ -309,5 +339,21 @@ def write_trunk(
         "teacher_file": Path(teacher_path).name,
         "distillation": json.dumps(asdict(config)),
     }
+    if init_trunk is not None:
+        metadata["init_trunk"] = json.dumps(_trunk_record(init_trunk))
     out.parent.mkdir(parents=True, exist_ok=True)
     save_file(state, str(out), metadata=metadata)
+
+
+def _trunk_record(path: Path) -> dict:
+    """What a trunk file's successor records of it: ``file``, ``sha256``, ``distillation`` and,
+    where it has one, its own ``init_trunk`` (nested)."""
+    metadata = read_trunk_metadata(path)
+    record = {
+        "file": path.name,
+        "sha256": file_digest(path),
+        "distillation": json.loads(metadata["distillation"]),
+    }
+    if "init_trunk" in metadata:
+        record["init_trunk"] = json.loads(metadata["init_trunk"])
+    return record

@@ -24,18 +24,23 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--resume", action="store_true", help="continue run-dir/last.pt")
     parser.add_argument("--workers", type=int, default=2, help="processes rendering the pool")
+    parser.add_argument(
+        "--init-trunk",
+        type=Path,
+        help="start from this trunk file (distilled for the same checkpoint) instead of random",
+    )
     for f in fields(DistillConfig):
         parser.add_argument(
             f"--{f.name.replace('_', '-')}", dest=f.name, type=f.type, default=f.default
         )
     args = vars(parser.parse_args(argv))
-    teacher, out, run_dir, resume, workers = (
-        args.pop(k) for k in ("checkpoint", "out", "run_dir", "resume", "workers")
+    teacher, out, run_dir, resume, workers, init_trunk = (
+        args.pop(k) for k in ("checkpoint", "out", "run_dir", "resume", "workers", "init_trunk")
     )
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s")
     try:
         config = DistillConfig(**args)
-        written = distill(teacher, config, run_dir, out, workers, resume)
+        written = distill(teacher, config, run_dir, out, workers, resume, init_trunk)
     except (CheckpointError, ValueError) as err:
         print(f"mvs2d-distill: {err}", file=sys.stderr)
         return 2
