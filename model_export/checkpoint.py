@@ -109,15 +109,19 @@ def save_checkpoint(
 
 def read_checkpoint_metadata(path: str | Path) -> dict[str, str]:
     """The safetensors metadata of one of our checkpoints (raises :class:`CheckpointError`)."""
+    return _metadata_of_format(path, FORMAT, "checkpoint", "an mvs2d checkpoint")
+
+
+def _metadata_of_format(path: str | Path, file_format: str, kind: str, is_a: str) -> dict[str, str]:
+    """The safetensors metadata of ``path`` if its ``format`` is ``file_format``, else
+    :class:`CheckpointError` (``kind`` names the file in errors, ``is_a`` what it is not)."""
     try:
         with safe_open(str(path), framework="pt") as f:
             metadata = f.metadata() or {}
     except (OSError, SafetensorError) as err:
-        raise CheckpointError(f"cannot read checkpoint {path}: {err}") from err
-    if metadata.get("format") != FORMAT:
-        raise CheckpointError(
-            f"{path} is not an mvs2d checkpoint (metadata format={metadata.get('format')!r})"
-        )
+        raise CheckpointError(f"cannot read {kind} {path}: {err}") from err
+    if metadata.get("format") != file_format:
+        raise CheckpointError(f"{path} is not {is_a} (metadata format={metadata.get('format')!r})")
     return metadata
 
 
@@ -175,16 +179,7 @@ def read_trunk(path: str | Path, teacher_sha256: str, teacher: str) -> dict[str,
 
 def read_trunk_metadata(path: str | Path) -> dict[str, str]:
     """The metadata of a trunk file (``format`` checked), or :class:`CheckpointError`."""
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            metadata = f.metadata() or {}
-    except (OSError, SafetensorError) as err:
-        raise CheckpointError(f"cannot read reference trunk {path}: {err}") from err
-    if metadata.get("format") != TRUNK_FORMAT:
-        raise CheckpointError(
-            f"{path} is not a reference trunk file (metadata format={metadata.get('format')!r})"
-        )
-    return metadata
+    return _metadata_of_format(path, TRUNK_FORMAT, "reference trunk", "a reference trunk file")
 
 
 def file_digest(path: str | Path) -> str:
