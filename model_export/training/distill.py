@@ -244,13 +244,12 @@ def distill(
     from (else it starts from a seeded random initialisation)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     state_path, config_path = run_dir / "last.pt", run_dir / "config.json"
-    teacher_sha256 = file_digest(teacher_path)
-    init_state = (
-        {} if init_trunk is None else read_trunk(init_trunk, teacher_sha256, str(teacher_path))
-    )
-    record = asdict(config) | {
-        "init_trunk_sha256": None if init_trunk is None else file_digest(init_trunk)
-    }
+    init_state, init_record = {}, None
+    if init_trunk is not None:
+        init_state = read_trunk(init_trunk, file_digest(teacher_path), str(teacher_path))
+        init_record = _trunk_record(init_trunk)
+    init_sha256 = None if init_record is None else init_record["sha256"]
+    record = asdict(config) | {"init_trunk_sha256": init_sha256}
     if resume:
         saved = json.loads(config_path.read_text())
         if saved != record:
@@ -266,7 +265,7 @@ def distill(
     student = SlimReferenceTrunk(
         {s: teacher.attention[s].key_channels for s in teacher.attention}
     ).train()
-    if init_state:
+    if init_trunk is not None:
         student.load_state_dict(
             {k.removeprefix(TRUNK_PREFIX): v.float() for k, v in init_state.items()}
         )
@@ -293,7 +292,7 @@ def distill(
             log.info("step %d %s", step + 1, " ".join(f"{k} {v:.4f}" for k, v in losses.items()))
         if (step + 1) % 100 == 0 or step + 1 == config.steps:
             _save_state(state_path, student, optimizer, generator, step + 1)
-    write_trunk(student, teacher_path, config, out, init_trunk)
+    write_trunk(student, teacher_path, config, out, init_record)
     return out
 
 
@@ -323,12 +322,12 @@ def write_trunk(
     teacher_path: Path,
     config: DistillConfig,
     out: Path,
-    init_trunk: Path | None = None,
+    init_record: dict | None = None,
 ) -> None:
     """The trunk file: the student's tensors in fp16 as ``reference_trunk.*``; metadata:
     ``format``, ``teacher_sha256``, ``teacher_file`` (its name), ``distillation`` (the
-    settings as JSON) and, for a run that started from a trunk file, ``init_trunk`` (JSON: its
-    ``file`` name, ``sha256``, ``distillation`` and its own ``init_trunk`` where it has one)."""
+    settings as JSON) and, for a run that started from a trunk file, ``init_trunk``
+    (``init_record``, that file's :func:`_trunk_record`, as JSON)."""
     state = {
         TRUNK_PREFIX + name: (t.half() if t.is_floating_point() else t).contiguous()
         for name, t in student.state_dict().items()
@@ -339,8 +338,8 @@ def write_trunk(
         "teacher_file": Path(teacher_path).name,
         "distillation": json.dumps(asdict(config)),
     }
-    if init_trunk is not None:
-        metadata["init_trunk"] = json.dumps(_trunk_record(init_trunk))
+    if init_record is not None:
+        metadata["init_trunk"] = json.dumps(init_record)
     out.parent.mkdir(parents=True, exist_ok=True)
     save_file(state, str(out), metadata=metadata)
 
