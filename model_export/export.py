@@ -12,6 +12,7 @@ import copy
 import sys
 import tempfile
 import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -325,6 +326,15 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="store weights as fp16 (half the file; computes in fp32)",
     )
+    parser.add_argument(
+        "--matching-ranks",
+        type=_ranks,
+        metavar="R,...",
+        help="fold each attention stage's queries and keys to R channels (one R per stage, in "
+        "order; model_export.low_rank_matching): the head samples R channels instead of the "
+        "checkpoint's; measured against the unfolded network on the validation data, recorded, "
+        "and refused past a 1%% AbsRel change",
+    )
     args = parser.parse_args(argv)
     from model_export.validation import VALIDATION_FRAMES
 
@@ -340,6 +350,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--working-resolutions: {err}")
         if not (args.validation_scenes or args.validation_frames):
             parser.error("--working-resolutions needs validation data (--validation-scenes N)")
+    if args.matching_ranks and not (args.validation_scenes or args.validation_frames):
+        parser.error("--matching-ranks needs validation data (--validation-scenes N)")
     if args.reference_trunk and not args.checkpoint:
         parser.error("--reference-trunk needs --checkpoint (the one it was distilled for)")
     try:
@@ -363,7 +375,22 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.fp16_weights:  # verify against the network with the weights the file holds
         model = model.half().float()
-    export_onnx(model, args.out, model_metadata(model, training_data, weights), args.fp16_weights)
+    metadata = model_metadata(model, training_data, weights)
+    if args.matching_ranks:
+        stages = model.config.attention_layers
+        if len(args.matching_ranks) != len(stages):
+            parser.error(
+                f"--matching-ranks: {len(args.matching_ranks)} ranks for the "
+                f"{len(stages)} attention stages {list(stages)}"
+            )
+        try:
+            model, metadata = _fold(
+                model, metadata, dict(zip(stages, args.matching_ranks, strict=True)), args
+            )
+        except ValueError as err:
+            print(f"mvs2d-export: --matching-ranks: {err}", file=sys.stderr)
+            return 1
+    export_onnx(model, args.out, metadata, args.fp16_weights)
     try:
         worst = verify_onnx(model, args.out)
     except RuntimeError as err:
@@ -396,6 +423,51 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mvs2d-export: stopped; removed {removed}", file=sys.stderr)
         raise
     return 0
+
+
+def _ranks(text: str) -> list[int]:
+    """``--matching-ranks``: comma-separated positive integers."""
+    try:
+        ranks = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated integers, got {text!r}"
+        ) from None
+    if not all(r > 0 for r in ranks):
+        raise argparse.ArgumentTypeError(f"ranks must be positive, got {text!r}")
+    return ranks
+
+
+def _fold(
+    model: MVS2D, metadata: ModelMetadata, ranks: dict[str, int], args: argparse.Namespace
+) -> tuple[MVS2D, ModelMetadata]:
+    """``model`` with its matching folded to ``ranks`` and ``metadata`` recording it; raises
+    ValueError for a rank the model cannot take or a fold past the 1% AbsRel bound."""
+    from model_export.low_rank_matching import fold_measured
+    from mvs2d_contract.runtime import MAX_ABSREL_CHANGE
+
+    folded, record = fold_measured(
+        model, metadata, ranks, args.validation_scenes, args.validation_frames, args.fp16_weights
+    )
+    for stage, rank in ranks.items():
+        print(
+            f"{stage}: queries and keys {record['channels'][stage]} -> {rank} channels, "
+            f"{record['energy'][stage]:.4%} of the matching's energy kept"
+        )
+    for name, measured in record["data"].items():
+        print(
+            f"fold on {name}: AbsRel {measured['absrel_unfolded']:.4f} -> {measured['absrel']:.4f}"
+            f" ({measured['absrel_change']:+.2%})"
+        )
+    if abs(record["absrel_change"]) > MAX_ABSREL_CHANGE:
+        raise ValueError(
+            f"the fold changes AbsRel by {record['absrel_change']:+.2%} (worst data set), past "
+            f"{MAX_ABSREL_CHANGE:.0%}: raise the ranks"
+        )
+    weights = (
+        f"{metadata.weights}; queries and keys folded to ranks {'/'.join(map(str, ranks.values()))}"
+    )
+    return folded, replace(metadata, weights=weights, matching_fold=record)
 
 
 def _record_working_resolution(

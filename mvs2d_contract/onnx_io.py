@@ -50,8 +50,10 @@ from mvs2d_contract.sampling import LINE, epipolar_sampling
 
 FORMAT_VERSION = "4"
 READABLE_FORMATS: tuple[str, ...] = ("3", FORMAT_VERSION)
-OPTIONAL_PROPS = ("working_resolution", "sampling_offsets")
-"""Metadata keys an older file may lack: ``working_resolution`` (absent: empty) and, in format 3,
+CURRENT_OPTIONAL_PROPS = ("working_resolution", "matching_fold")
+"""Metadata keys a file of this format may lack (absent: empty)."""
+OPTIONAL_PROPS = (*CURRENT_OPTIONAL_PROPS, "sampling_offsets")
+"""Metadata keys an older file may lack: those of this format and, in format 3,
 ``sampling_offsets`` (absent: the line alone at every stage)."""
 SIZE_MULTIPLE = 32
 MIN_SIDE = 64
@@ -210,6 +212,10 @@ class ModelMetadata:
     """How the default working resolution was chosen, by measurement at export
     (``model_export.working_resolution``): ``chosen`` [H, W] and what each candidate scored.
     Empty (or absent, in files exported before it): the training resolution is the default."""
+    matching_fold: dict = field(default_factory=dict)
+    """Where the export folded the attention's queries and keys to fewer channels
+    (``model_export.low_rank_matching``): ``ranks`` and ``channels`` per stage and the measured
+    AbsRel change. Empty (or absent): the checkpoint's channels."""
     format_version: str = FORMAT_VERSION
 
     @property
@@ -230,6 +236,7 @@ class ModelMetadata:
         props["sampling_offsets"] = json.dumps([list(v) for v in self.sampling_offsets])
         props["validation"] = json.dumps(self.validation, sort_keys=True)
         props["working_resolution"] = json.dumps(self.working_resolution, sort_keys=True)
+        props["matching_fold"] = json.dumps(self.matching_fold, sort_keys=True)
         props["output_meanings"] = json.dumps({k: output_meaning(k) for k in self.outputs})
         return props
 
@@ -242,7 +249,7 @@ class ModelMetadata:
                 f"model format_version is {version!r}; this build reads {list(READABLE_FORMATS)} "
                 "(re-export the checkpoint with this build's mvs2d-export)"
             )
-        optional = OPTIONAL_PROPS if version != FORMAT_VERSION else ("working_resolution",)
+        optional = OPTIONAL_PROPS if version != FORMAT_VERSION else CURRENT_OPTIONAL_PROPS
         missing = [k for k in cls.__dataclass_fields__ if k not in props and k not in optional]
         if missing:
             raise ContractError(f"model metadata lacks {missing} (is it an mvs2d export?)")
@@ -271,6 +278,7 @@ class ModelMetadata:
                 quantization=props["quantization"],
                 validation=json.loads(props["validation"]),
                 working_resolution=json.loads(props.get("working_resolution", "{}")),
+                matching_fold=json.loads(props.get("matching_fold", "{}")),
             )
         except (ValueError, TypeError) as err:
             raise ContractError(f"model metadata does not parse: {err}") from err

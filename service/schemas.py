@@ -177,6 +177,11 @@ class ModelInfo(BaseModel):
     validation: dict[str, dict] = Field(
         description="reduced-precision paths measured against fp32 at export, by provider/precision"
     )
+    matching_fold: dict = Field(
+        description="where the export folded the attention's queries and keys to fewer channels "
+        "(mvs2d-export --matching-ranks): ranks and channels per stage and the AbsRel change it "
+        "measured (empty: the checkpoint's channels)"
+    )
 
 
 class ProtocolError(BaseModel):

@@ -120,6 +120,7 @@ def test_model_health_and_metrics(server) -> None:
     # no measured default: the training resolution
     assert info["default_working_resolution"] == info["training_resolution"]
     assert info["working_resolution_choice"] == {}
+    assert info["matching_fold"] == {}  # the checkpoint's query and key channels
     # auto on a model with no recorded validation: fp32, on OpenVINO where it is installed.
     provider = "cpu" if openvino_backend()[0] is None else "openvino"
     execution = info["execution"]

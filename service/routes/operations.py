@@ -56,6 +56,7 @@ async def model_info(state: State) -> ModelInfo:
             validated=choice.validation,
         ),
         validation=m.validation,
+        matching_fold=m.matching_fold,
     )
 
 

@@ -1,16 +1,22 @@
-"""The bundled model against its slim-reference-trunk twin, side by side in one run: speed with
-2 and 6 references (and the 6/2-reference FPS ratio), what one more reference costs per engine
-stage, and AbsRel on the synthetic test split and, where present, the real ScanNet frames.
+"""The bundled model against its twins (other exports of the same checkpoint: the slim reference
+trunk, low-rank matching), side by side in one run: speed with 2 and 6 references (and the
+6/2-reference FPS ratio), what one more reference costs per engine stage, and AbsRel on the
+synthetic test split and, where present, the real ScanNet frames.
 
     mvs2d-export --checkpoint checkpoints/mvs2d_scannet_synthetic.fp16.safetensors \\
         --reference-trunk checkpoints/mvs2d_scannet_synthetic.slim_references.fp16.safetensors \\
         --fp16-weights --validation-scenes 4 --working-resolutions 288x384 --out runs/slim.onnx
-    python benchmarks/reference_trunk.py --slim runs/slim.onnx [--path auto/auto] [--repeats 7]
+    mvs2d-export --checkpoint checkpoints/mvs2d_scannet_synthetic.fp16.safetensors \\
+        --matching-ranks 16,8,4 \\
+        --fp16-weights --validation-scenes 4 --working-resolutions 288x384 --out runs/fold.onnx
+    python benchmarks/model_twins.py --twin slim=runs/slim.onnx --twin fold=runs/fold.onnx \\
+        [--path auto/auto] [--repeats 7]
 
 Speed is ``DepthEngine.estimate`` on a 640x480 request with the reference cache off (every
 reference runs its trunk, as in a fresh request), at the bundled model's default working size
-and at 480x640; the two models and both reference counts take turns within each repeat, so
-their ratios are measured side by side. Prints the CPU first.
+and at 480x640; the models and both reference counts take turns within each repeat, so their
+ratios are measured side by side. ``head``: the split graph's head alone, keys given, fastest calls,
+so what one more reference adds there is not lost in the rest of a request's noise. Prints the CPU first.
 Not part of CI (minutes; this machine is noisy: compare numbers within one run only).
 """
 
@@ -33,9 +39,10 @@ from model_export.evaluation import (  # noqa: E402
     scannet_folder,
     synthetic_test_split,
 )
+from model_export.export import random_inputs  # noqa: E402
 from model_export.validation import HIGH_RESOLUTION, VALIDATION_FRAMES  # noqa: E402
 from model_export.working_resolution import latency_request  # noqa: E402
-from mvs2d_contract.onnx_io import read_metadata  # noqa: E402
+from mvs2d_contract.onnx_io import graph_feed, read_metadata  # noqa: E402
 from mvs2d_contract.runtime import choose_path  # noqa: E402
 from service.engine import DepthEngine, EngineOptions  # noqa: E402
 from service.settings import BUNDLED_MODEL  # noqa: E402
@@ -104,8 +111,41 @@ def speed(models: dict[str, Path], path: str, repeats: int) -> None:
         print(f"| {name} | {size[0]}x{size[1]} | {cells} |")
 
 
+def head(models: dict[str, Path], path: str, repeats: int) -> None:
+    """The head alone (the split graph's second part: source encoder, attention, decoder) on
+    random scenes whose keys are given: the fastest of ``repeats`` calls with 2 and 6 references
+    (a call's own cost, which the host's other load only adds to: a reference adds a few ms to a
+    head of hundreds, less than medians move here), the models and counts taking turns, and what
+    one more reference adds to it."""
+    provider, precision = path.split("/")
+    options = EngineOptions(provider=provider, precision=precision, reference_cache_mb=0)
+    engines = {name: DepthEngine(model, options) for name, model in models.items()}
+    print("\n## the head alone: keys given, fastest calls")
+    print("| model | working size | 2 refs ms | 6 refs ms | per extra reference ms |")
+    print("| --- | --- | --- | --- | --- |")
+    default = read_metadata(models["bundled"]).default_resolution
+    for size in sorted({tuple(default), HIGH_RESOLUTION}):
+        runs = []
+        for name, engine in engines.items():
+            for refs in REFERENCES:
+                feed = graph_feed(engine.metadata, *random_inputs(refs, *size, seed=refs))
+                feed |= engine.sessions.reference_keys(feed.pop("references"))
+                runs.append((name, refs, engine, feed))
+        times = {(name, refs): [] for name, refs, _, _ in runs}
+        for round_ in range(repeats + 1):  # the first round warms up
+            for name, refs, engine, feed in runs:
+                started = time.perf_counter()
+                engine.sessions.head.run(["depth"], feed)
+                if round_:
+                    times[(name, refs)].append(time.perf_counter() - started)
+        for name in engines:
+            two, six = (min(times[(name, refs)]) * 1000 for refs in REFERENCES)
+            extra = (six - two) / (REFERENCES[1] - REFERENCES[0])
+            print(f"| {name} | {size[0]}x{size[1]} | {two:.1f} | {six:.1f} | {extra:.2f} |")
+
+
 def accuracy(models: dict[str, Path], path: str, scenes: int) -> None:
-    """AbsRel of both models, each on the path ``path`` resolves to for it (``auto`` takes a
+    """AbsRel of every model, each on the path ``path`` resolves to for it (``auto`` takes a
     reduced precision only where the model records its validation), at the default size and
     480x640."""
     metadata = read_metadata(models["bundled"])
@@ -117,8 +157,9 @@ def accuracy(models: dict[str, Path], path: str, scenes: int) -> None:
         chosen = choose_path(read_metadata(model), *path.split("/")).path
         print(f"- {name}: {chosen}")
         predictors[name] = onnx_predictor(model, chosen, threads=2)[0]
-    print("| data | working size | bundled | slim | change |")
-    print("| --- | --- | --- | --- | --- |")
+    twins = [name for name in models if name != "bundled"]
+    print(f"| data | working size | bundled | {' | '.join(twins)} |")
+    print(f"| --- | --- | --- | {' | '.join('---' for _ in twins)} |")
     for size in sorted({tuple(metadata.default_resolution), HIGH_RESOLUTION}):
         data = {f"synthetic test split ({scenes})": partial(synthetic_test_split, scenes, size)}
         if frames.is_dir():
@@ -129,27 +170,48 @@ def accuracy(models: dict[str, Path], path: str, scenes: int) -> None:
                 name: evaluate(predict, samples(), size, depth_range)["abs_rel"]
                 for name, predict in predictors.items()
             }
-            change = (absrel["slim"] - absrel["bundled"]) / absrel["bundled"]
-            print(
-                f"| {label} | {size[0]}x{size[1]} | {absrel['bundled']:.4f} | {absrel['slim']:.4f} "
-                f"| {change:+.1%} |"
+            base = absrel["bundled"]
+            cells = " | ".join(
+                f"{absrel[name]:.4f} ({(absrel[name] - base) / base:+.1%})" for name in twins
             )
+            print(f"| {label} | {size[0]}x{size[1]} | {base:.4f} | {cells} |")
+
+
+def _twin(text: str) -> tuple[str, Path]:
+    name, _, model = text.partition("=")
+    if not name or not model or name == "bundled":
+        raise argparse.ArgumentTypeError(f"expected NAME=MODEL (NAME not 'bundled'), got {text!r}")
+    return name, Path(model)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--model", type=Path, default=BUNDLED_MODEL)
-    parser.add_argument("--slim", type=Path, required=True, help="the slim-trunk export")
+    parser.add_argument(
+        "--twin",
+        type=_twin,
+        action="append",
+        required=True,
+        metavar="NAME=MODEL",
+        help="another export of the bundled checkpoint (repeatable)",
+    )
     parser.add_argument("--path", default="auto/auto", help="provider/precision (default auto)")
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--scenes", type=int, default=24, help="synthetic test scenes")
-    parser.add_argument("--parts", default="speed,accuracy", help="speed, accuracy or both")
+    parser.add_argument(
+        "--parts", default="speed,head,accuracy", help="comma-separated: speed, head, accuracy"
+    )
     args = parser.parse_args()
     print(cpu_line())
-    models = {"bundled": args.model, "slim": args.slim}
+    models = {"bundled": args.model, **dict(args.twin)}
     parts = set(args.parts.split(","))
+    unknown = parts - {"speed", "head", "accuracy"}
+    if unknown:
+        parser.error(f"--parts: unknown {sorted(unknown)}")
     if "speed" in parts:
         speed(models, args.path, args.repeats)
+    if "head" in parts:
+        head(models, args.path, 2 * args.repeats)
     if "accuracy" in parts:
         accuracy(models, args.path, args.scenes)
 
