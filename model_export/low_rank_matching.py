@@ -13,7 +13,9 @@ form being the share of sum(S^2) left out (:attr:`StageMoments.energy`). Both ma
 they fold into the query convolution (weight and bias) and into the key convolution (bias-free;
 the stage's own or the slim trunk's): the network keeps its code, its keys get r channels, and
 the head samples and multiplies r channels per hypothesis instead of c. The logits' scale stays
-1/sqrt(c): the fold approximates the same logits.
+1/sqrt(c): the fold approximates the same logits. Each folded stage's layout is chosen again for
+r channels (:func:`model_export.attention.layout_for`: ``scannet_robust``'s layer4, similarity
+first at c = 128, samples its r keys instead).
 
 The bundled checkpoint at ranks 16 / 8 / 4 (layer2 / layer3 / layer4, of 32 / 64 / 128): AbsRel on
 12 rendered validation scenes and the real frame at 288x384 and 480x640 within -0.4..+0.3% of
@@ -30,10 +32,12 @@ import numpy as np
 import torch
 from torch import nn
 
+from model_export.attention import layout_for
 from model_export.data.synthetic import SyntheticDataset
 from model_export.evaluation import Sample, evaluate, network_predictor, rendered_samples
 from model_export.inputs import network_inputs
 from model_export.mvs2d import MVS2D
+from model_export.resnet import STAGE_STRIDES
 from model_export.validation import VALIDATION_VIEWS, validation_data
 from mvs2d_contract.onnx_io import ModelMetadata
 
@@ -143,6 +147,8 @@ def fold_matching(model: MVS2D, moments: dict[str, StageMoments], ranks: dict[st
         else:
             model.reference_trunk.keys[stage] = key
         attention.key_channels = rank
+        samples = attention.depth_code.weight.shape[0] * attention.band
+        attention.layout = layout_for(rank, samples, STAGE_STRIDES[stage])
 
 
 def _folded(projection: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:

@@ -50,6 +50,7 @@ def test_a_full_rank_fold_keeps_the_logits(model_and_moments) -> None:
     fold_matching(folded, moments, channels)
     for stage, logits in _logits(folded).items():
         assert _close(logits, _logits(model)[stage]), stage
+    assert folded.attention["layer4"].layout == "similarity"  # as unfolded, at c = 128
     assert all(moments[s].energy(c) == pytest.approx(1.0) for s, c in channels.items())
 
 
@@ -72,6 +73,7 @@ def test_a_fold_to_the_rank_of_the_form_keeps_the_logits_and_one_below_does_not(
         inputs = random_inputs(2, 64, 96, seed=5)[1]
         keys = folded.reference_keys(torch.from_numpy(inputs))
         assert all(k.shape[2] == rank for k in keys.values())
+        assert folded.attention["layer4"].layout == "sampled"  # the cheaper one at 3 channels
         for stage, logits in _logits(folded).items():
             assert _close(logits, expected[stage]) == keeps, (rank, stage)
         assert all((moments[s].energy(rank) > 0.999999) == keeps for s in model.attention)
