@@ -26,6 +26,7 @@ the unfolded network; at 12 / 4 / 4 up to +1.5%, at 8 on layer2 up to +12%
 import copy
 from collections.abc import Iterable
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +46,7 @@ FIT_SCENES = 16
 """Rendered training scenes the moments are taken over (at the training resolution)."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class StageMoments:
     """One stage's second moments of queries (over source pixels) and keys (over reference
     pixels), float64 [c, c] each."""
@@ -53,9 +54,11 @@ class StageMoments:
     query: np.ndarray
     key: np.ndarray
 
+    @cached_property
     def factors(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(L_q, L_k, U, S, V^T): the Cholesky factors of the moments (a trace-relative 1e-9
-        added to the diagonal, for channels that never fire) and the SVD of L_q^T L_k."""
+        added to the diagonal, for channels that never fire) and the SVD of L_q^T L_k; computed
+        once."""
         channels = self.query.shape[0]
         factors = [
             np.linalg.cholesky(m + 1e-9 * np.trace(m) / channels * np.eye(channels))
@@ -66,12 +69,12 @@ class StageMoments:
 
     def energy(self, rank: int) -> float:
         """The share of the whitened form's sum(S^2) that ``rank`` directions keep."""
-        s = self.factors()[3]
+        s = self.factors[3]
         return float(np.sum(s[:rank] ** 2) / np.sum(s**2))
 
     def projections(self, rank: int) -> tuple[np.ndarray, np.ndarray]:
         """[r, c] maps (A^T, B^T) with (A^T q) . (B^T k) ~ q . k."""
-        l_q, l_k, u, s, vt = self.factors()
+        l_q, l_k, u, s, vt = self.factors
         root = np.sqrt(s[:rank])[:, None]
         return root * (u[:, :rank].T @ np.linalg.inv(l_q)), root * (vt[:rank] @ np.linalg.inv(l_k))
 
