@@ -35,6 +35,7 @@ from model_export.training.distill import (
     write_trunk,
 )
 from model_export.training.distill_cli import main as distill_main
+from model_export.training.trunk_pruning import pruned_trunk
 from mvs2d_contract.onnx_io import load_model, split_graph
 
 from fixtures import deterministic_model
@@ -226,3 +227,60 @@ def test_the_committed_slim_trunk_stands_in_for_the_bundled_references() -> None
     }
     assert abs_rel["slim"] < 1.1 * abs_rel["teacher"], abs_rel
     assert abs_rel["undistilled"] > 1.5 * abs_rel["teacher"], abs_rel
+
+
+def _silence_all_but(teacher: MVS2D, generator: torch.Generator) -> None:
+    """Give ``teacher``'s trunk random running statistics and make exactly half of each channel
+    group dead (zero batch-norm scale and shift): its stream channels in every stage, and every
+    block's inner channels. What stays alive is drawn with ``generator``."""
+    extractor = teacher.feature_extractor
+
+    def silence(norm: torch.nn.BatchNorm2d, dead: torch.Tensor) -> None:
+        norm.running_mean.copy_(torch.randn(norm.num_features, generator=generator))
+        norm.running_var.copy_(torch.rand(norm.num_features, generator=generator) + 0.5)
+        norm.weight[dead] = 0
+        norm.bias[dead] = 0
+
+    def half(count: int) -> torch.Tensor:
+        return torch.randperm(count, generator=generator)[: count // 2]
+
+    with torch.no_grad():
+        dead = half(extractor.channels["stem"])
+        silence(extractor.bn1, dead)
+        for name in extractor.stages:
+            if name != "layer1":
+                dead = half(extractor.channels[name])
+            for block in getattr(extractor, name):
+                silence(block.bn1, half(block.bn1.num_features))
+                silence(block.bn2, dead)
+                if block.downsample is not None:
+                    silence(block.downsample[1], dead)
+
+
+def test_a_teacher_start_keeps_the_teachers_live_channels() -> None:
+    """``start = "teacher"``: for a teacher whose trunk has exactly half of each channel group
+    dead, the pruned student keeps the live half and gives the teacher's own keys."""
+    teacher = deterministic_model(VARIANT).float().eval()
+    _silence_all_but(teacher, torch.Generator().manual_seed(3))
+    images = torch.rand(4, 3, 64, 96, generator=torch.Generator().manual_seed(4))
+    keys = {s: teacher.attention[s].key for s in teacher.attention}
+    student = pruned_trunk(teacher.feature_extractor, keys, images).eval()
+    with torch.no_grad():
+        expected = teacher.reference_keys(images[None])
+        got = student(images)
+    assert set(got) == set(expected) == set(teacher.attention)
+    for stage, key in got.items():
+        target = expected[stage][0]
+        assert torch.allclose(key, target, atol=1e-5 * target.abs().max()), stage
+
+
+def test_a_teacher_start_and_an_init_trunk_exclude_each_other(
+    teacher_and_trunk, tmp_path: Path, capsys
+) -> None:
+    teacher_path, trunk_path, _ = teacher_and_trunk
+    run = tmp_path / "run"
+    files = ["--checkpoint", str(teacher_path), "--out", str(tmp_path / "o"), "--run-dir", str(run)]
+    assert distill_main([*files, "--init-trunk", str(trunk_path), "--start", "teacher"]) == 2
+    assert "exclude each other" in capsys.readouterr().err and not run.exists()
+    assert distill_main([*files, "--start", "pruned"]) == 2
+    assert "start must be one of ('random', 'teacher'), got 'pruned'" in capsys.readouterr().err

@@ -15,9 +15,12 @@ The result is a *trunk file*: the student's tensors and, in its metadata, the SH
 teacher checkpoint it was distilled for (keys from another teacher's queries mean nothing);
 :func:`model_export.checkpoint.load_checkpoint` joins the two.
 
-A run may start from a trunk file distilled for the same teacher (``init_trunk``), to go on
-with other settings (a lower rate, another resolution: usually ``key_steps = 0``); the trunk it
-writes records the one it started from, and that one's own record, in ``init_trunk``.
+The student starts from seeded random tensors, or from the teacher's own ResNet-18 at its most
+active half of each channel group (``start = "teacher"``: closer to the teacher after the same
+steps). A run may instead start from a trunk file distilled for the same teacher
+(``init_trunk``), to go on with other settings (a lower rate, another resolution: usually
+``key_steps = 0``); the trunk it writes records the one it started from, and that one's own
+record, in ``init_trunk``.
 """
 
 import json
@@ -42,6 +45,7 @@ from model_export.inputs import network_inputs
 from model_export.mvs2d import MVS2D
 from model_export.reference_trunk import SlimReferenceTrunk
 from model_export.training.objective import colour_augment
+from model_export.training.trunk_pruning import pruned_trunk
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +53,8 @@ QUERY_MOMENT_SAMPLES = 32
 """Pool samples whose source queries give the phase-1 weights."""
 SEED_OFFSET = 20_000
 """Distillation scenes' seeds start here (training runs use ``seed * 10_000_000``)."""
+STARTS = ("random", "teacher")
+"""The values of ``DistillConfig.start``."""
 
 
 @dataclass(frozen=True)
@@ -70,6 +76,9 @@ class DistillConfig:
     """Linear warm-up at the start of each phase, then cosine decay to 0."""
     key_weight: float = 0.1
     """Weight of the key regression in phase 2."""
+    start: str = "random"
+    """The student's first tensors: ``random`` (seeded) or ``teacher`` (the teacher's ResNet-18
+    at its most active channels: :mod:`model_export.training.trunk_pruning`)."""
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -84,6 +93,8 @@ class DistillConfig:
             raise ValueError(f"need scenes, batch_size, warmup_steps >= 1 and steps >= 0: {low}")
         if self.views < 2:
             raise ValueError(f"views must be >= 2 (a source and references), got {self.views}")
+        if self.start not in STARTS:
+            raise ValueError(f"start must be one of {STARTS}, got {self.start!r}")
         if self.height % 32 or self.width % 32:
             raise ValueError(
                 f"height and width must be multiples of 32, got {self.height}x{self.width}"
@@ -242,6 +253,8 @@ def distill(
     SHA-256 of ``init_trunk``) and the run state ``last.pt`` (every 100 steps; ``resume`` goes
     on from it). ``init_trunk``: a trunk file for the same teacher that the student starts
     from (else it starts from a seeded random initialisation)."""
+    if init_trunk is not None and config.start != "random":
+        raise ValueError(f"start={config.start!r} and an init trunk exclude each other")
     run_dir.mkdir(parents=True, exist_ok=True)
     state_path, config_path = run_dir / "last.pt", run_dir / "config.json"
     init_state, init_record = {}, None
@@ -262,9 +275,7 @@ def distill(
     targets = KeyTargets(teacher, pool)
     generator = torch.Generator().manual_seed(config.seed)
     torch.manual_seed(config.seed)
-    student = SlimReferenceTrunk(
-        {s: teacher.attention[s].key_channels for s in teacher.attention}
-    ).train()
+    student = _first_student(teacher, pool, config).train()
     if init_trunk is not None:
         student.load_state_dict(
             {k.removeprefix(TRUNK_PREFIX): v.float() for k, v in init_state.items()}
@@ -294,6 +305,19 @@ def distill(
             _save_state(state_path, student, optimizer, generator, step + 1)
     write_trunk(student, teacher_path, config, out, init_record)
     return out
+
+
+def _first_student(
+    teacher: MVS2D, pool: SyntheticDataset, config: DistillConfig
+) -> SlimReferenceTrunk:
+    """The student before its first step, as ``config.start`` says (the teacher's channels
+    ranked on every view of the pool's first :data:`QUERY_MOMENT_SAMPLES` samples)."""
+    if config.start == "random":
+        return SlimReferenceTrunk({s: teacher.attention[s].key_channels for s in teacher.attention})
+    count = min(QUERY_MOMENT_SAMPLES, len(pool))
+    images = torch.cat([pool[index]["images"] for index in range(count)])
+    keys = {s: teacher.attention[s].key for s in teacher.attention}
+    return pruned_trunk(teacher.feature_extractor, keys, images)
 
 
 def _save_state(
