@@ -252,7 +252,7 @@ def distill(
     it. ``run_dir`` holds the scene pool (``pool/``), ``config.json`` (the settings and the
     SHA-256 of ``init_trunk``) and the run state ``last.pt`` (every 100 steps; ``resume`` goes
     on from it). ``init_trunk``: a trunk file for the same teacher that the student starts
-    from (else it starts from a seeded random initialisation)."""
+    from (else it starts as ``config.start`` says; only ``random`` goes with a trunk file)."""
     if init_trunk is not None and config.start != "random":
         raise ValueError(f"start={config.start!r} and an init trunk exclude each other")
     run_dir.mkdir(parents=True, exist_ok=True)
