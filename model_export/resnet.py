@@ -80,11 +80,14 @@ class ResNet18(nn.Module):
         """[B, 3, H, W] -> [B, 64, H/2, W/2]."""
         return self.relu(self.bn1(self.conv1(images)))
 
+    def stage_input(self, name: str, x: torch.Tensor) -> torch.Tensor:
+        """What stage ``name``'s first block reads, given the previous stage's map (the stem's
+        for ``layer1``, which reads it max-pooled)."""
+        return self.maxpool(x) if name == "layer1" else x
+
     def stage(self, name: str, x: torch.Tensor) -> torch.Tensor:
         """Run one stage; ``layer1`` includes the max pool that precedes it."""
-        if name == "layer1":
-            x = self.maxpool(x)
-        return getattr(self, name)(x)
+        return getattr(self, name)(self.stage_input(name, x))
 
     def stage_maps(self, images: torch.Tensor, names: Iterable[str]) -> dict[str, torch.Tensor]:
         """[B, 3, H, W] -> stage name -> its map [B, C, H/s, W/s], for the stages in ``names``

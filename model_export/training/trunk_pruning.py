@@ -65,7 +65,7 @@ def _activity(
     inner = {}
     start = _mean_square(x)
     for name in extractor.stages:
-        x = extractor.maxpool(x) if name == "layer1" else x
+        x = extractor.stage_input(name, x)
         score = start if name == "layer1" else 0
         for index, block in enumerate(getattr(extractor, name)):
             hidden = block.relu(block.bn1(block.conv1(x)))
