@@ -50,7 +50,8 @@ from model_export.training.trunk_pruning import pruned_trunk
 log = logging.getLogger(__name__)
 
 QUERY_MOMENT_SAMPLES = 32
-"""Pool samples whose source queries give the phase-1 weights."""
+"""Pool samples whose source queries give the phase-1 weights (and whose views rank the
+teacher's channels for ``start = "teacher"``)."""
 SEED_OFFSET = 20_000
 """Distillation scenes' seeds start here (training runs use ``seed * 10_000_000``)."""
 STARTS = ("random", "teacher")
